@@ -1,0 +1,163 @@
+"""Shared value types and the conventions every module follows.
+
+Conventions (see INTERFACES.md):
+
+- Images are ``(H, W)`` or ``(H, W, 3)`` arrays indexed ``image[row, col]``.
+- Pixel points are ``(N, 2)`` float arrays in ``(x, y)`` order (x = column);
+  integer values are pixel centres, as in OpenCV.
+- OpenCV sizes are ``(width, height)`` and are called ``image_size_wh``.
+- Lengths in 3D are millimetres; the camera frame is OpenCV's (x right,
+  y down, z forward). Stereo extrinsics follow ``cv2.stereoCalibrate``:
+  ``X_right = R @ X_left + T``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera with OpenCV distortion.
+
+    Attributes
+    ----------
+    K : (3, 3) ndarray of float
+        Camera matrix, pixels.
+    dist : (n,) ndarray of float
+        OpenCV distortion ``[k1, k2, p1, p2, k3, ...]``.
+    """
+
+    K: NDArray[np.float64]
+    dist: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=float)
+        dist = np.asarray(self.dist, dtype=float).ravel()
+        if K.shape != (3, 3):
+            raise ValueError(f"`K` must have shape (3, 3), got {K.shape}")
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise ValueError(f"`K` must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
+        if dist.size not in (4, 5, 8, 12, 14):
+            raise ValueError(f"`dist` must have 4, 5, 8, 12 or 14 terms, got {dist.size}")
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", dist)
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+
+@dataclass(frozen=True)
+class StereoCalibration:
+    """A calibrated stereo pair: two cameras and ``X_right = R @ X_left + T`` (mm)."""
+
+    image_size_wh: tuple[int, int]
+    left: Camera
+    right: Camera
+    R: NDArray[np.float64]
+    T: NDArray[np.float64]
+    rms_px: float | None = None
+    rms_per_pair_px: tuple[float, ...] | None = None
+    extra: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        w, h = (int(v) for v in self.image_size_wh)
+        if w <= 0 or h <= 0:
+            raise ValueError(f"`image_size_wh` must be positive, got {self.image_size_wh}")
+        R = np.asarray(self.R, dtype=float)
+        T = np.asarray(self.T, dtype=float).ravel()
+        if R.shape != (3, 3):
+            raise ValueError(f"`R` must have shape (3, 3), got {R.shape}")
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError("`R` must be a rotation matrix (orthonormal, det +1)")
+        if T.shape != (3,):
+            raise ValueError(f"`T` must have 3 elements, got {T.shape}")
+        if not np.linalg.norm(T) > 0:
+            raise ValueError("`T` must be non-zero: the cameras cannot share a centre")
+        object.__setattr__(self, "image_size_wh", (w, h))
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "T", T)
+
+    @property
+    def baseline_mm(self) -> float:
+        return float(np.linalg.norm(self.T))
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One segmented object, its mask stored as a crop.
+
+    Attributes
+    ----------
+    mask : (h, w) ndarray of bool
+        The instance inside its box.
+    offset_xy : (int, int)
+        Column and row of ``mask[0, 0]`` in the full image.
+    score : float
+        Segmenter confidence in [0, 1].
+    label : str
+        Class name.
+    """
+
+    mask: NDArray[np.bool_]
+    offset_xy: tuple[int, int]
+    score: float = 1.0
+    label: str = "larva"
+
+    @property
+    def bbox_xywh(self) -> tuple[int, int, int, int]:
+        """Tight box ``[x, y, w, h]`` of the mask in full-image pixels."""
+        rows = np.flatnonzero(self.mask.any(axis=1))
+        cols = np.flatnonzero(self.mask.any(axis=0))
+        if rows.size == 0:
+            return (int(self.offset_xy[0]), int(self.offset_xy[1]), 0, 0)
+        x0, y0 = self.offset_xy
+        return (int(x0 + cols[0]), int(y0 + rows[0]),
+                int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
+
+    @property
+    def area_px(self) -> int:
+        return int(np.count_nonzero(self.mask))
+
+    def full_mask(self, image_shape_hw: tuple[int, int]) -> NDArray[np.bool_]:
+        """The mask pasted into a full ``(H, W)`` image (clipped at the borders)."""
+        H, W = image_shape_hw
+        out = np.zeros((H, W), dtype=bool)
+        x0, y0 = self.offset_xy
+        h, w = self.mask.shape
+        xa, ya = max(x0, 0), max(y0, 0)
+        xb, yb = min(x0 + w, W), min(y0 + h, H)
+        if xa < xb and ya < yb:
+            out[ya:yb, xa:xb] = self.mask[ya - y0:yb - y0, xa - x0:xb - x0]
+        return out
+
+    @staticmethod
+    def from_full_mask(mask: NDArray[np.bool_], *, score: float = 1.0, label: str = "larva",
+                       pad_px: int = 0) -> "Instance":
+        """Crop a full-image mask to its box (plus ``pad_px``, clipped)."""
+        mask = np.asarray(mask, dtype=bool)
+        rows = np.flatnonzero(mask.any(axis=1))
+        cols = np.flatnonzero(mask.any(axis=0))
+        if rows.size == 0:
+            raise ValueError("`mask` is empty")
+        y0 = max(int(rows[0]) - pad_px, 0)
+        y1 = min(int(rows[-1]) + pad_px + 1, mask.shape[0])
+        x0 = max(int(cols[0]) - pad_px, 0)
+        x1 = min(int(cols[-1]) + pad_px + 1, mask.shape[1])
+        return Instance(mask[y0:y1, x0:x1].copy(), (x0, y0), float(score), label)
