@@ -199,3 +199,19 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+
+
+def list_images(spec: str | os.PathLike) -> list[Path]:
+    """Images named by a folder, a glob pattern or a single file, sorted by name."""
+    import glob as _glob
+    p = Path(spec)
+    if p.is_dir():
+        files = [f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()]
+    elif p.is_file():
+        files = [p]
+    else:
+        files = [Path(f) for f in _glob.glob(str(spec)) if Path(f).is_file()]
+    return sorted(files, key=lambda f: f.name)

@@ -39,6 +39,22 @@ def _as_points(points, name: str) -> NDArray[np.float64]:
     return points
 
 
+def undistort_points(points_xy, K, dist, R=None, P=None) -> NDArray[np.float64]:
+    """Distorted pixels -> ideal points (``P`` None: normalised coordinates), ``(N, 2)``.
+
+    Iterates OpenCV's undistortion to 1e-12 (the default 5 iterations leave
+    errors of a few hundredths of a pixel at the corners of a distorted
+    image). Works with OpenCV 4 (``undistortPointsIter``) and 5.
+    """
+    pts = np.asarray(points_xy, dtype=np.float64).reshape(-1, 1, 2)
+    R = np.eye(3) if R is None else R
+    if hasattr(cv2, "undistortPointsIter"):
+        out = cv2.undistortPointsIter(pts, K, dist, R, P, _UNDISTORT_CRITERIA)
+    else:
+        out = cv2.undistortPoints(pts, K, dist, R=R, P=P, criteria=_UNDISTORT_CRITERIA)
+    return out.reshape(-1, 2)
+
+
 def _check_side(side: str) -> None:
     if side not in _SIDES:
         raise ValueError(f"side must be one of {list(_SIDES)}, got {side!r}")
@@ -209,8 +225,7 @@ class StereoRig:
         K, dist, R, P = self._K_dist_R_P(side)
         if pts.shape[0] == 0:
             return pts.copy()
-        out = cv2.undistortPointsIter(pts.reshape(-1, 1, 2), K, dist, R, P, _UNDISTORT_CRITERIA)
-        return out.reshape(-1, 2)
+        return undistort_points(pts, K, dist, R, P)
 
     def unrectify_points(self, points_rect_xy, side: str = "left") -> NDArray[np.float64]:
         """Rectified pixels -> original (distorted) pixels, ``(N, 2)``."""
