@@ -215,3 +215,20 @@ def list_images(spec: str | os.PathLike) -> list[Path]:
     else:
         files = [Path(f) for f in _glob.glob(str(spec)) if Path(f).is_file()]
     return sorted(files, key=lambda f: f.name)
+
+
+def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
+    """ROBOT_FROM_CAMERA.json -> (4, 4) rigid transform in mm."""
+    d = read_json(path)
+    if not isinstance(d, dict) or d.get("format") != "pestloc.extrinsics/1":
+        raise InputError(f"{path}: expected format 'pestloc.extrinsics/1'")
+    if d.get("units", "mm") != "mm":
+        raise InputError(f"{path}: units must be 'mm'")
+    try:
+        M = np.array(d["robot_from_camera"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"{path}: needs robot_from_camera as a 4x4 list") from None
+    if M.shape != (4, 4) or not np.allclose(M[3], [0, 0, 0, 1]) or \
+            not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6):
+        raise InputError(f"{path}: robot_from_camera must be a 4x4 rigid transform")
+    return M

@@ -1,0 +1,140 @@
+"""``pestloc locate``: strike points of one stereo pair, or of folders/globs of pairs."""
+
+from __future__ import annotations
+
+import csv
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import typer
+
+from .. import io
+from ..errors import InputError, PestLocError
+from ..progress import progress_bar
+
+log = logging.getLogger(__name__)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("locate")(locate)
+
+
+def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics):
+    from ..pipeline import Locator, LocatorConfig
+    from ..rectification import StereoRig
+    from ..segmentation import available
+    if segmenter not in available():
+        raise InputError(f"--segmenter must be one of {sorted(available())}, got {segmenter!r}")
+    rig = StereoRig.from_calibration(io.read_calibration(calib))
+    try:
+        cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
+                            workspace_mm=tuple(workspace_mm) if workspace_mm else None,
+                            z_tolerance_mm=z_tolerance_mm)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    robot = io.read_extrinsics(extrinsics) if extrinsics else None
+    seg = "nir" if segmenter == "truth" else segmenter
+    return Locator(rig, segmenter=seg, config=cfg, robot_from_camera=robot), segmenter == "truth"
+
+
+def locate_pair(locator, left: Path, right: Path, *, truth: bool = False) -> tuple[dict, object, tuple]:
+    t0 = time.perf_counter()
+    L, R = io.read_image(left), io.read_image(right)
+    decode_ms = 1e3 * (time.perf_counter() - t0)
+    instances = None
+    if truth:
+        from ..segmentation.truth import TruthSegmenter
+        inst_path = left.with_name(left.stem.replace("left", "left_instances") + ".png") \
+            if "left" in left.stem else left.with_name("left_instances.png")
+        if not inst_path.is_file():
+            raise InputError(f"--segmenter truth needs {inst_path}")
+        instances = TruthSegmenter(io.read_image(inst_path)).segment(L)
+    from ..results import to_result_dict
+    det = locator.locate(L, R, instances=instances)
+    return to_result_dict(det, left_image=str(left), right_image=str(right), decode_ms=decode_ms), det, (L, R)
+
+
+def locate(
+    left: str = typer.Argument(..., help="Left image, or a folder / quoted glob of left images."),
+    right: str = typer.Argument(..., help="Right image, or a folder / quoted glob of right images."),
+    calib: Path = typer.Option(..., "--calib", help="Calibration JSON (or OpenCV YAML)."),
+    out: Path = typer.Option(..., "--out", help="RESULT.json for one pair; a folder for many."),
+    segmenter: str = typer.Option("nir", "--segmenter", help="nir, otsu, hsv, maskrcnn or truth."),
+    depth_range_mm: tuple[float, float] = typer.Option((400.0, 600.0), "--depth-range-mm"),
+    workspace_mm: tuple[float, float, float, float] = typer.Option(
+        None, "--workspace-mm", help="XMIN XMAX YMIN YMAX in the left camera frame, mm."),
+    z_tolerance_mm: float = typer.Option(2.0, "--z-tolerance-mm", help="Laser depth of focus, mm."),
+    extrinsics: Path = typer.Option(None, "--extrinsics", help="ROBOT_FROM_CAMERA.json (4x4, mm)."),
+    csv_out: Path = typer.Option(None, "--csv", help="Also write the targets as CSV."),
+    annotate: Path = typer.Option(None, "--annotate", help="Write annotated images into this folder."),
+) -> None:
+    """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
+    locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics)
+    lp, rp = Path(left), Path(right)
+    if lp.is_file() and rp.is_file():
+        result, det, imgs = locate_pair(locator, lp, rp, truth=truth)
+        io.write_json(out, result)
+        if csv_out:
+            write_csv(csv_out, [result])
+        if annotate:
+            write_annotations(annotate, lp.stem, det, *imgs)
+        n = len(result["targets"])
+        typer.echo(f"{n} target(s), {sum(t['fire'] for t in result['targets'])} to fire, "
+                   f"{result['timings_ms']['total']:.1f} ms -> {out}", err=True)
+        return
+    lefts, rights = io.list_images(left), io.list_images(right)
+    if not lefts:
+        raise InputError(f"no left images found for {left!r}")
+    if len(lefts) != len(rights):
+        raise InputError(f"{len(lefts)} left images but {len(rights)} right images")
+    out.mkdir(parents=True, exist_ok=True)
+    pairs, results, failed = [], [], 0
+    with progress_bar("locating", len(lefts)) as advance:
+        for a, b in zip(lefts, rights):
+            entry = {"left_image": str(a), "right_image": str(b), "result": None, "error": None}
+            try:
+                result, det, imgs = locate_pair(locator, a, b, truth=truth)
+                name = f"{a.stem}.json"
+                io.write_json(out / name, result)
+                entry["result"] = name
+                results.append(result)
+                if annotate:
+                    write_annotations(annotate, a.stem, det, *imgs)
+            except PestLocError as e:
+                entry["error"] = str(e).splitlines()[0]
+                failed += 1
+            pairs.append(entry)
+            advance()
+    io.write_json(out / "summary.json", {"format": "pestloc.batch/1", "pairs": pairs})
+    if csv_out:
+        write_csv(csv_out, results)
+    typer.echo(f"{len(pairs) - failed} pair(s) located, {failed} failed -> {out}", err=True)
+    if failed:
+        raise typer.Exit(1)
+
+
+def write_csv(path: Path, results: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols = ["left_image", "id", "x_mm", "y_mm", "z_mm", "sigma_x_mm", "sigma_y_mm", "sigma_z_mm",
+            "left_x_px", "left_y_px", "right_x_px", "right_y_px", "disparity_px", "body_width_mm",
+            "body_length_mm", "score", "match_score", "fire", "flags"]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for r in results:
+            for t in r["targets"]:
+                xyz = t["xyz_mm"] or [None] * 3
+                sig = t["sigma_mm"] or [None] * 3
+                lp = t["left_px"] or [None] * 2
+                rp = t["right_px"] or [None] * 2
+                w.writerow([r["left_image"], t["id"], *xyz, *sig, *lp, *rp, t["disparity_px"], t["body_width_mm"],
+                            t["body_length_mm"], t["score"], t["match_score"], int(t["fire"]), ";".join(t["flags"])])
+
+
+def write_annotations(folder: Path, stem: str, det, left, right) -> None:
+    from .. import viz
+    io.write_image(Path(folder) / f"{stem}_left_annotated.png", viz.annotate_left(left, det))
+    io.write_image(Path(folder) / f"{stem}_right_annotated.png", viz.annotate_right(right, det))
+

@@ -1,0 +1,475 @@
+"""The locating pipeline: a stereo pair in, strike points in 3D out.
+
+``Locator`` is built once per calibration (rectification maps, disparity
+window, workspace) and reused for every pair::
+
+    rectify (only what matching needs) -> segment -> 2D strike point
+    -> constrained matching along the skeleton -> 3D arc-length midpoint
+    -> depth correction (silhouette depth -> body surface) -> triangulate
+
+No files, no printing: arrays in, dataclasses out (`Detections`);
+`results.to_result_dict` turns them into the RESULT.json schema.
+
+Depth correction
+----------------
+The correlation of a larva's region locks mostly onto its silhouette,
+whose contour lies at the depth of the body's centreline, one body radius
+behind the surface point facing the camera (the strike point). For each
+target the radius is estimated from its own body width at the strike point
+(``r = w_px * Z / (2 f)``), and the point is moved from the centreline
+``C`` to ``C + r * u``, ``u`` pointing to the camera, orthogonal to the
+body's 3D tangent (the definition of the strike point in INTERFACES.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InputError
+from .matching import MatchConfig, match_points
+from .rectification import StereoRig
+from .segmentation import Segmenter
+from .segmentation import get as get_segmenter
+from .segmentation.base import ScaleHint
+from .strike import StrikeConfig, midpoint_along, strike_point
+from .triangulation import project_points, triangulate
+from .types import Instance
+
+log = logging.getLogger(__name__)
+
+BLOCKING_FLAGS = frozenset({"low_match", "outside_depth_range", "outside_workspace", "truncated",
+                            "occluded", "too_small"})
+
+
+@dataclass(frozen=True)
+class LocatorConfig:
+    depth_range_mm: tuple[float, float] = (400.0, 600.0)
+    workspace_mm: tuple[float, float, float, float] | None = None  # XMIN XMAX YMIN YMAX; None: reference box
+    workspace_size_mm: tuple[float, float] = (400.0, 260.0)          # default box, centred between the cameras
+    z_tolerance_mm: float = 2.0
+    spot_radius_mm: float = 1.4
+    strike: StrikeConfig = field(default_factory=StrikeConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    window_margin_px: int = 4
+    min_window_px: int = 15
+    max_window_px: int = 81
+    refine_3d: bool = True
+    path_samples: int = 7
+    depth_correction: str = "radius"        # "radius" | "none"
+    hole_check: bool = True
+    hole_depth_mm: float = 6.0              # a candidate this far behind its leaf is a hole
+    row_search_px: int = 1
+    drift_threshold_px: float = 0.5
+    sigma_2d_px: float = 0.35               # 1-sigma of the 2D strike point (image plane)
+
+    def __post_init__(self) -> None:
+        z0, z1 = self.depth_range_mm
+        if not (0 < z0 < z1):
+            raise ValueError(f"`depth_range_mm` must satisfy 0 < min < max, got {self.depth_range_mm}")
+        if self.workspace_mm is not None:
+            x0, x1, y0, y1 = self.workspace_mm
+            if not (x0 < x1 and y0 < y1):
+                raise ValueError(f"`workspace_mm` must be XMIN < XMAX, YMIN < YMAX, got {self.workspace_mm}")
+        if self.depth_correction not in ("radius", "none"):
+            raise ValueError(f"depth_correction must be one of ['none', 'radius'], got {self.depth_correction!r}")
+        if self.z_tolerance_mm <= 0:
+            raise ValueError(f"`z_tolerance_mm` must be > 0, got {self.z_tolerance_mm}")
+
+
+@dataclass
+class Target:
+    """One located larva (see RESULT.json in INTERFACES.md)."""
+
+    id: int
+    instance: Instance
+    left_px: NDArray | None = None
+    right_px: NDArray | None = None
+    left_rect_px: NDArray | None = None
+    disparity_px: float | None = None
+    xyz_mm: NDArray | None = None
+    sigma_mm: NDArray | None = None
+    xyz_robot_mm: NDArray | None = None
+    body_width_px: float | None = None
+    body_width_mm: float | None = None
+    body_length_mm: float | None = None
+    score: float = 1.0
+    match_score: float | None = None
+    fire: bool = False
+    flags: list[str] = field(default_factory=list)
+    path_xy: NDArray | None = None          # skeleton path in the original left image
+    row_offset_px: float | None = None
+
+
+@dataclass
+class Detections:
+    image_size_wh: tuple[int, int]
+    targets: list[Target]
+    warnings: list[str]
+    timings_ms: dict[str, float]
+    rejected: list[Instance] = field(default_factory=list)  # candidates dropped as holes
+
+
+class Locator:
+    """Locate larvae in stereo pairs of one calibrated rig.
+
+    Parameters
+    ----------
+    rig : StereoRig
+    segmenter : str or Segmenter
+        A registry name (``"nir"``, ``"hsv"``, ...) or an object with
+        ``segment(image) -> list[Instance]``.
+    config : LocatorConfig
+    robot_from_camera : (4, 4) ndarray, optional
+        Rigid transform (mm) from the left camera frame to the robot's.
+    """
+
+    def __init__(self, rig: StereoRig, *, segmenter: str | Segmenter = "nir",
+                 config: LocatorConfig = LocatorConfig(), robot_from_camera=None) -> None:
+        self.rig = rig
+        self.config = config
+        if isinstance(segmenter, str):
+            kwargs = {}
+            if segmenter in ("nir",):
+                kwargs["scale"] = ScaleHint(rig.calibration.left.fx, config.depth_range_mm)
+            segmenter = get_segmenter(segmenter, **kwargs)
+        self.segmenter = segmenter
+        self.disparity_range_px = rig.disparity_range_px(config.depth_range_mm)
+        self.workspace_mm = config.workspace_mm or self._default_workspace()
+        if robot_from_camera is not None:
+            M = np.asarray(robot_from_camera, float)
+            if M.shape != (4, 4) or not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6):
+                raise ValueError("`robot_from_camera` must be a 4x4 rigid transform")
+            robot_from_camera = M
+        self.robot_from_camera = robot_from_camera
+        t0 = time.perf_counter()
+        self._maps = {side: cv2.initUndistortRectifyMap(*self._kdrp(side), rig.image_size_wh, cv2.CV_32FC1)
+                      for side in ("left", "right")}
+        self.init_ms = 1e3 * (time.perf_counter() - t0)
+
+    # -------------------------------------------------------------- helpers
+    def _kdrp(self, side):
+        c = self.rig.calibration
+        cam = c.left if side == "left" else c.right
+        R, P = (self.rig.R1, self.rig.P1) if side == "left" else (self.rig.R2, self.rig.P2)
+        return cam.K, cam.dist, R, P
+
+    def _default_workspace(self) -> tuple[float, float, float, float]:
+        c = self.rig.calibration
+        centre = -c.R.T @ c.T / 2.0  # midway between the camera centres, left frame
+        sx, sy = self.config.workspace_size_mm
+        return (centre[0] - sx / 2, centre[0] + sx / 2, centre[1] - sy / 2, centre[1] + sy / 2)
+
+    def _rect_roi(self, image, side, x0, y0, w, h) -> NDArray[np.float32]:
+        mx, my = self._maps[side]
+        H, W = mx.shape
+        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
+        out = np.zeros((h, w), np.float32)
+        if xa < xb and ya < yb:
+            out[ya - y0:yb - y0, xa - x0:xb - x0] = cv2.remap(
+                image, mx[ya:yb, xa:xb], my[ya:yb, xa:xb], cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
+        return out
+
+    def _to_epipolar(self, a: NDArray) -> NDArray:
+        """Rectified ROI -> matcher frame (search along +x, right image at x - d)."""
+        if self.rig.vertical:
+            a = a.T
+        if self.rig.baseline_sign < 0:
+            a = a[:, ::-1]
+        return np.ascontiguousarray(a)
+
+    def _pts_to_epipolar(self, pts_local: NDArray, roi_wh) -> NDArray:
+        p = pts_local.copy()
+        w, h = roi_wh
+        if self.rig.vertical:
+            p = p[:, ::-1]
+            w, h = h, w
+        if self.rig.baseline_sign < 0:
+            p[:, 0] = (w - 1) - p[:, 0]
+        return p
+
+    # ------------------------------------------------------------ matching
+    def match_rect(self, left, right, pts_rect: NDArray, window_px: int,
+                   template_masks=None, row_search_px: int = 0):
+        """Match rectified left points into the right image (ROI remaps only).
+
+        Returns the matcher's result for the points (disparity along the
+        baseline, > 0 in front of the rig).
+        """
+        dmin, dmax = self.disparity_range_px
+        half = window_px // 2 + row_search_px + 2
+        lo = np.floor(pts_rect.min(axis=0)).astype(int) - half
+        hi = np.ceil(pts_rect.max(axis=0)).astype(int) + half + 1
+        along = 1 if self.rig.vertical else 0
+        s = self.rig.baseline_sign
+        # the right image holds the match at (coordinate - s*d) along the baseline
+        if s > 0:
+            lo[along] -= int(np.ceil(dmax)) + 2
+        else:
+            hi[along] += int(np.ceil(dmax)) + 2
+        x0, y0 = int(lo[0]), int(lo[1])
+        w, h = int(hi[0] - lo[0]), int(hi[1] - lo[1])
+        L = self._to_epipolar(self._rect_roi(left, "left", x0, y0, w, h))
+        R = self._to_epipolar(self._rect_roi(right, "right", x0, y0, w, h))
+        pts = self._pts_to_epipolar(pts_rect - [x0, y0], (w, h))
+        cfg = replace(self.config.match, row_search_px=row_search_px)
+        return match_points(L, R, pts, disparity_range_px=(dmin, dmax), window_px=window_px,
+                            template_masks=template_masks, config=cfg)
+
+    def right_rect_from(self, pts_rect: NDArray, d: NDArray) -> NDArray:
+        out = pts_rect.copy()
+        along = 1 if self.rig.vertical else 0
+        out[:, along] -= self.rig.baseline_sign * d
+        return out
+
+    # -------------------------------------------------------------- locate
+    def locate(self, left: NDArray, right: NDArray, *, instances: list[Instance] | None = None) -> Detections:
+        """Locate every larva of a stereo pair (original, distorted images).
+
+        ``instances`` skips segmentation (e.g. ground-truth masks).
+        """
+        rig, cfg = self.rig, self.config
+        for name, img in (("left image", left), ("right image", right)):
+            if img is None or img.ndim not in (2, 3) or img.dtype != np.uint8:
+                raise InputError(f"{name} must be an 8-bit grey or BGR image")
+            rig.check_image(img, name)
+        if left.shape != right.shape:
+            raise InputError(f"left and right images differ: {left.shape} vs {right.shape}")
+        timings = dict.fromkeys(("rectify", "segment", "strike", "match", "triangulate"), 0.0)
+        t_start = time.perf_counter()
+        grey_l = left if left.ndim == 2 else cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
+        grey_r = right if right.ndim == 2 else cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
+
+        t = time.perf_counter()
+        if instances is None:
+            instances = self.segmenter.segment(left)
+        timings["segment"] += _ms(t)
+
+        H, W = grey_l.shape
+        targets: list[Target] = []
+        rejected: list[Instance] = []
+        row_offsets = []
+        for inst in instances:
+            tgt = Target(id=len(targets) + 1, instance=inst, score=float(inst.score))
+            t = time.perf_counter()
+            x0, y0 = inst.offset_xy
+            h, w = inst.mask.shape
+            border = bool(inst.mask[0].any() and y0 == 0 or inst.mask[-1].any() and y0 + h >= H
+                          or inst.mask[:, 0].any() and x0 == 0 or inst.mask[:, -1].any() and x0 + w >= W)
+            sp = strike_point(inst.mask, config=cfg.strike, touches_border=border)
+            timings["strike"] += _ms(t)
+            tgt.flags.extend(sp.flags)
+            if not np.all(np.isfinite(sp.point_xy)):
+                tgt.flags.append("no_strike_point")
+                targets.append(tgt)
+                continue
+            off = np.array([x0, y0], float)
+            p2d = sp.point_xy + off
+            tgt.body_width_px = float(sp.body_width_px)
+            tgt.path_xy = sp.path_xy + off if sp.path_xy is not None and len(sp.path_xy) else None
+            self._match_target(tgt, grey_l, grey_r, p2d, sp, timings, row_offsets)
+            if tgt.xyz_mm is not None and "hole" in tgt.flags:
+                rejected.append(inst)
+                continue
+            tgt.id = len(targets) + 1
+            targets.append(tgt)
+
+        warnings = []
+        if len(row_offsets) and float(np.median(np.abs(row_offsets))) > cfg.drift_threshold_px:
+            warnings.append("calibration_drift")
+        total = _ms(t_start)
+        timings["total"] = total
+        return Detections(rig.image_size_wh, targets, warnings, {k: round(v, 3) for k, v in timings.items()},
+                          rejected)
+
+    def _window_for(self, width_px: float) -> int:
+        cfg = self.config
+        win = int(round(2.0 * width_px + 2 * cfg.window_margin_px))
+        win = int(np.clip(win, cfg.min_window_px, cfg.max_window_px))
+        return win | 1
+
+    def _match_target(self, tgt: Target, grey_l, grey_r, p2d, sp, timings, row_offsets) -> None:
+        rig, cfg = self.rig, self.config
+        win = self._window_for(tgt.body_width_px)
+        t = time.perf_counter()
+        pts = [p2d]
+        path = tgt.path_xy
+        n_path = 0
+        if cfg.refine_3d and path is not None and len(path) >= 4 and "curled" not in tgt.flags:
+            idx = np.linspace(0, len(path) - 1, cfg.path_samples).round().astype(int)
+            pts.extend(path[idx])
+            n_path = len(idx)
+        pts = np.asarray(pts, float)
+        pts_rect = rig.rectify_points(pts, "left")
+        timings["rectify"] += _ms(t)
+
+        t = time.perf_counter()
+        res = self.match_rect(grey_l, grey_r, pts_rect, win, row_search_px=cfg.row_search_px)
+        timings["match"] += _ms(t)
+
+        t = time.perf_counter()
+        d = np.asarray(res.disparity_px, float)
+        valid = np.asarray(res.valid, bool)
+        tgt.match_score = float(res.score[0]) if np.isfinite(res.score[0]) else None
+        reason0 = res.reason[0] if len(res.reason) else ""
+        if cfg.row_search_px > 0 and valid[0] and np.isfinite(res.row_offset_px[0]):
+            tgt.row_offset_px = float(res.row_offset_px[0])
+            row_offsets.append(tgt.row_offset_px)
+
+        p_strike_2d, d_strike, length_3d = p2d, float(d[0]), None
+        if n_path and valid[1:].sum() >= 3:
+            p_strike_2d, d_strike, length_3d = self._refine_3d(path, idx, d[1:], valid[1:], p2d, d[0], valid[0])
+        if not np.isfinite(d_strike):
+            tgt.flags.append(reason0 or "low_match")
+            tgt.left_px = np.asarray(p2d, float)
+            timings["triangulate"] += _ms(t)
+            return
+        if not valid[0]:
+            tgt.flags.append(reason0 if reason0 in ("outside_depth_range",) else "low_match")
+
+        p_rect = rig.rectify_points(p_strike_2d, "left")
+        C = triangulate(p_rect, [d_strike], rig)[0]
+        Z = float(np.linalg.norm(C))
+        f = rig.f_rect
+        r_mm = tgt.body_width_px * C[2] / (2.0 * rig.calibration.left.fx)
+        tangent = self._tangent_3d(path, p_strike_2d, d_strike) if path is not None else None
+        X = C.copy()
+        if self.config.depth_correction == "radius":
+            u = -C / Z
+            if tangent is not None:
+                u = u - (u @ tangent) * tangent
+                u /= np.linalg.norm(u)
+            X = C + r_mm * u
+        tgt.xyz_mm = X
+        tgt.body_width_mm = float(2 * r_mm)
+        if length_3d is not None:
+            tgt.body_length_mm = float(length_3d * 1.0)
+        elif sp.body_length_px:
+            tgt.body_length_mm = float(sp.body_length_px * C[2] / rig.calibration.left.fx)
+        tgt.left_px = project_points(X[None], rig, "left")[0]
+        tgt.right_px = project_points(X[None], rig, "right")[0]
+        tgt.left_rect_px = p_rect[0]
+        # disparity of the reported (corrected) point
+        Xr = X @ rig.R1.T
+        tgt.disparity_px = float(f * rig.baseline_mm / Xr[2])
+        sig_d = float(res.sigma_px[0]) if np.isfinite(res.sigma_px[0]) else 0.3
+        tgt.sigma_mm = self._sigma(X, sig_d, tgt.body_width_px)
+        if self.robot_from_camera is not None:
+            tgt.xyz_robot_mm = self.robot_from_camera[:3, :3] @ X + self.robot_from_camera[:3, 3]
+
+        # hole check: compare with the leaf around the candidate
+        if cfg.hole_check:
+            self._hole_check(tgt, grey_l, grey_r, p_strike_2d, path, d_strike, win)
+
+        z0, z1 = cfg.depth_range_mm
+        if not (z0 <= Xr[2] <= z1) and "outside_depth_range" not in tgt.flags:
+            tgt.flags.append("outside_depth_range")
+        x0, x1, y0, y1 = self.workspace_mm
+        if not (x0 <= X[0] <= x1 and y0 <= X[1] <= y1):
+            tgt.flags.append("outside_workspace")
+        tgt.fire = fire_decision(tgt, cfg)
+        timings["triangulate"] += _ms(t)
+
+    def _refine_3d(self, path, idx, d_samp, ok, p2d, d0, ok0):
+        """3D arc-length midpoint of the skeleton path.
+
+        The path is lifted to 3D with the disparity interpolated (along the
+        2D arc length) between the matched samples; the midpoint is taken
+        at half the 3D length. Its disparity is the strike point's own
+        match shifted by the interpolated change along the path.
+        """
+        rig = self.rig
+        s_path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        s_samp = s_path[idx][ok]
+        d_path = np.interp(s_path, s_samp, d_samp[ok])
+        P3 = triangulate(rig.rectify_points(path, "left"), d_path, rig)
+        seg3 = np.linalg.norm(np.diff(P3, axis=0), axis=1)
+        if not (np.all(np.isfinite(seg3)) and seg3.sum() > 0):
+            return p2d, float(d0) if ok0 else np.nan, None
+        p_mid = midpoint_along(path, seg3)
+        cum3 = np.concatenate([[0.0], np.cumsum(seg3)])
+        s_mid = float(np.interp(cum3[-1] / 2, cum3, s_path))
+        k0 = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
+        d_mid = float(np.interp(s_mid, s_samp, d_samp[ok]))
+        if ok0:
+            d_mid = float(d0) + d_mid - float(np.interp(s_path[k0], s_samp, d_samp[ok]))
+        return p_mid, d_mid, float(seg3.sum())
+
+    def _tangent_3d(self, path, p2d, d) -> NDArray | None:
+        if path is None or len(path) < 3:
+            return None
+        k = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
+        a, b = path[max(k - 3, 0)], path[min(k + 3, len(path) - 1)]
+        ab = self.rig.rectify_points(np.array([a, b]), "left")
+        P = triangulate(ab, [d, d], self.rig)
+        t = P[1] - P[0]
+        n = np.linalg.norm(t)
+        return t / n if n > 0 and np.isfinite(n) else None
+
+    def _hole_check(self, tgt, grey_l, grey_r, p2d, path, d_strike, win) -> None:
+        if path is None or len(path) < 3:
+            return
+        k = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
+        a, b = path[max(k - 3, 0)], path[min(k + 3, len(path) - 1)]
+        t = b - a
+        if not np.linalg.norm(t) > 0:
+            return
+        t = t / np.linalg.norm(t)
+        n = np.array([-t[1], t[0]])
+        off = tgt.body_width_px * 0.5 + win * 0.5 + 3
+        probes = np.array([p2d + n * off, p2d - n * off])
+        H, W = grey_l.shape
+        inside = (probes[:, 0] >= 0) & (probes[:, 0] < W) & (probes[:, 1] >= 0) & (probes[:, 1] < H)
+        probes = probes[inside]
+        if len(probes) == 0:
+            return
+        pr = self.rig.rectify_points(probes, "left")
+        res = self.match_rect(grey_l, grey_r, pr, win)
+        ok = np.asarray(res.valid, bool)
+        if ok.sum() == 0:
+            return
+        d_leaf = float(np.median(np.asarray(res.disparity_px)[ok]))
+        fb = self.rig.f_rect * self.rig.baseline_mm
+        z_leaf, z_cand = fb / d_leaf, fb / d_strike
+        if z_cand - z_leaf > self.config.hole_depth_mm:
+            tgt.flags.append("hole")
+
+    def _sigma(self, X, sigma_d_px, width_px) -> NDArray:
+        """1-sigma per axis (mm) from the disparity sigma and the 2D point's sigma."""
+        rig = self.rig
+        fb = rig.f_rect * rig.baseline_mm
+        Z = X[2]
+        sz = Z * Z / fb * sigma_d_px
+        s2 = max(self.config.sigma_2d_px, 0.02 * (width_px or 0))
+        sx = np.hypot(Z / rig.fx_rect * s2, abs(X[0]) / Z * sz)
+        sy = np.hypot(Z / rig.fy_rect * s2, abs(X[1]) / Z * sz)
+        return np.array([sx, sy, sz])
+
+    def locate_dict(self, left, right, *, left_image: str | None = None, right_image: str | None = None,
+                    instances=None, include_masks: bool = True) -> dict:
+        """`locate`, returned as a RESULT.json dict."""
+        from .results import to_result_dict
+        det = self.locate(left, right, instances=instances)
+        return to_result_dict(det, left_image=left_image, right_image=right_image, include_masks=include_masks)
+
+
+def fire_decision(tgt: Target, cfg: LocatorConfig) -> bool:
+    """INTERFACES.md's rule: located, no blocking flag, uncertainty inside the strike tolerance."""
+    if tgt.xyz_mm is None or tgt.sigma_mm is None or not np.all(np.isfinite(tgt.xyz_mm)):
+        return False
+    if BLOCKING_FLAGS.intersection(tgt.flags):
+        return False
+    sx, sy, sz = tgt.sigma_mm
+    lateral_ok = 2 * np.hypot(sx, sy) <= min(cfg.spot_radius_mm,
+                                             (tgt.body_width_mm or np.inf) / 2)
+    return bool(lateral_ok and 2 * sz <= cfg.z_tolerance_mm)
+
+
+def _ms(t0: float) -> float:
+    return 1e3 * (time.perf_counter() - t0)
