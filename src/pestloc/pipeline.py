@@ -57,10 +57,14 @@ class LocatorConfig:
     strike: StrikeConfig = field(default_factory=StrikeConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     window_margin_px: int = 4
+    mask_template: bool = True              # mask-shaped templates (the body, not its shadow)
+    mask_margin_px: int = 2
+    core_fraction: float = 0.6              # template = body core: mask eroded by this share of the half-width
+    core_depth_bias: float = 0.0            # core matches sit this many radii below the top surface
     min_window_px: int = 15
     max_window_px: int = 81
     refine_3d: bool = True
-    path_samples: int = 7
+    path_samples: int = 9
     depth_correction: str = "radius"        # "radius" | "none"
     hole_check: bool = True
     hole_depth_mm: float = 6.0              # a candidate this far behind its leaf is a hole
@@ -195,12 +199,15 @@ class Locator:
         return p
 
     # ------------------------------------------------------------ matching
-    def match_rect(self, left, right, pts_rect: NDArray, window_px: int,
-                   template_masks=None, row_search_px: int = 0):
+    def match_rect(self, left, right, pts_rect: NDArray, window_px: int, *,
+                   instance: Instance | None = None, row_search_px: int = 0, erode_px: int = 0):
         """Match rectified left points into the right image (ROI remaps only).
 
-        Returns the matcher's result for the points (disparity along the
-        baseline, > 0 in front of the rig).
+        With ``instance``, the template is mask-shaped: the instance's mask,
+        rectified and dilated by ``config.mask_margin_px``, so that what lies
+        beside the body (its shadow, the leaf below it) does not steer the
+        match. Returns the matcher's result (disparity along the baseline,
+        > 0 in front of the rig).
         """
         dmin, dmax = self.disparity_range_px
         half = window_px // 2 + row_search_px + 2
@@ -209,18 +216,46 @@ class Locator:
         along = 1 if self.rig.vertical else 0
         s = self.rig.baseline_sign
         # the right image holds the match at (coordinate - s*d) along the baseline
+        reach = int(np.ceil(dmax)) + 8  # the matcher searches 3 px past the range, plus its kernel
         if s > 0:
-            lo[along] -= int(np.ceil(dmax)) + 2
+            lo[along] -= reach
         else:
-            hi[along] += int(np.ceil(dmax)) + 2
+            hi[along] += reach
         x0, y0 = int(lo[0]), int(lo[1])
         w, h = int(hi[0] - lo[0]), int(hi[1] - lo[1])
         L = self._to_epipolar(self._rect_roi(left, "left", x0, y0, w, h))
         R = self._to_epipolar(self._rect_roi(right, "right", x0, y0, w, h))
         pts = self._pts_to_epipolar(pts_rect - [x0, y0], (w, h))
+        masks = None
+        if instance is not None:
+            M = self._to_epipolar(self._rect_mask_roi(instance, x0, y0, w, h))
+            m = self.config.mask_margin_px if erode_px <= 0 else 0
+            if m > 0:
+                M = cv2.dilate(M, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * m + 1, 2 * m + 1)))
+            if erode_px > 0:
+                M = cv2.erode(M, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * erode_px + 1,) * 2))
+            hw = window_px // 2
+            Mp = np.pad(M, hw)
+            masks = []
+            for x, y in np.rint(pts).astype(int):
+                win = Mp[y:y + 2 * hw + 1, x:x + 2 * hw + 1] > 0
+                masks.append(win if win.shape == (2 * hw + 1, 2 * hw + 1) and win.sum() >= 9 else None)
         cfg = replace(self.config.match, row_search_px=row_search_px)
         return match_points(L, R, pts, disparity_range_px=(dmin, dmax), window_px=window_px,
-                            template_masks=template_masks, config=cfg)
+                            template_masks=masks, config=cfg)
+
+    def _rect_mask_roi(self, inst: Instance, x0, y0, w, h) -> NDArray[np.uint8]:
+        """The instance's mask in a rectified left ROI (nearest neighbour)."""
+        mx, my = self._maps["left"]
+        H, W = mx.shape
+        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
+        out = np.zeros((h, w), np.uint8)
+        if xa < xb and ya < yb:
+            ox, oy = inst.offset_xy
+            out[ya - y0:yb - y0, xa - x0:xb - x0] = cv2.remap(
+                inst.mask.astype(np.uint8), mx[ya:yb, xa:xb] - ox, my[ya:yb, xa:xb] - oy, cv2.INTER_NEAREST,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return out
 
     def right_rect_from(self, pts_rect: NDArray, d: NDArray) -> NDArray:
         out = pts_rect.copy()
@@ -297,76 +332,78 @@ class Locator:
     def _match_target(self, tgt: Target, grey_l, grey_r, p2d, sp, timings, row_offsets) -> None:
         rig, cfg = self.rig, self.config
         win = self._window_for(tgt.body_width_px)
-        t = time.perf_counter()
-        pts = [p2d]
         path = tgt.path_xy
-        n_path = 0
-        if cfg.refine_3d and path is not None and len(path) >= 4 and "curled" not in tgt.flags:
+        t = time.perf_counter()
+        use_path = cfg.refine_3d and path is not None and len(path) >= 4 and "curled" not in tgt.flags
+        s_path = idx = None
+        pts = [p2d]
+        if use_path:
+            s_path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
             idx = np.linspace(0, len(path) - 1, cfg.path_samples).round().astype(int)
             pts.extend(path[idx])
-            n_path = len(idx)
         pts = np.asarray(pts, float)
         pts_rect = rig.rectify_points(pts, "left")
         timings["rectify"] += _ms(t)
 
         t = time.perf_counter()
-        res = self.match_rect(grey_l, grey_r, pts_rect, win, row_search_px=cfg.row_search_px)
+        res, d, valid, sig, is_core = self._match_samples(tgt, grey_l, grey_r, pts_rect, win)
         timings["match"] += _ms(t)
 
         t = time.perf_counter()
-        d = np.asarray(res.disparity_px, float)
-        valid = np.asarray(res.valid, bool)
+        r_px = tgt.body_width_px / 2.0
+        if cfg.depth_correction == "radius":
+            d = self._to_centreline(pts_rect, d, r_px, is_core)
         tgt.match_score = float(res.score[0]) if np.isfinite(res.score[0]) else None
-        reason0 = res.reason[0] if len(res.reason) else ""
+        reason0 = str(res.reason[0])
         if cfg.row_search_px > 0 and valid[0] and np.isfinite(res.row_offset_px[0]):
             tgt.row_offset_px = float(res.row_offset_px[0])
             row_offsets.append(tgt.row_offset_px)
 
-        p_strike_2d, d_strike, length_3d = p2d, float(d[0]), None
-        if n_path and valid[1:].sum() >= 3:
-            p_strike_2d, d_strike, length_3d = self._refine_3d(path, idx, d[1:], valid[1:], p2d, d[0], valid[0])
-        if not np.isfinite(d_strike):
-            tgt.flags.append(reason0 or "low_match")
-            tgt.left_px = np.asarray(p2d, float)
-            timings["triangulate"] += _ms(t)
-            return
-        if not valid[0]:
-            tgt.flags.append(reason0 if reason0 in ("outside_depth_range",) else "low_match")
+        p_strike, d_strike, sig_d, length_mm, tangent = p2d, float(d[0]), float(sig[0]), None, None
+        fit = None
+        if use_path:
+            k0 = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
+            s_all = np.concatenate([[s_path[k0]], s_path[idx]])
+            fit = _fit_profile(s_all[valid], d[valid], sig[valid])
+        if fit is not None:
+            p_strike, d_strike, sig_d, length_mm, tangent = self._refine_3d(path, s_path, fit)
+        elif not valid[0]:
+            if reason0 != "outside_depth_range" or not np.isfinite(d[0]):
+                tgt.flags.append("low_match")
+                tgt.left_px = np.asarray(p2d, float)
+                timings["triangulate"] += _ms(t)
+                return
+        if fit is None and not valid[0]:
+            tgt.flags.append("outside_depth_range" if reason0 == "outside_depth_range" else "low_match")
 
-        p_rect = rig.rectify_points(p_strike_2d, "left")
-        C = triangulate(p_rect, [d_strike], rig)[0]
-        Z = float(np.linalg.norm(C))
-        f = rig.f_rect
+        p_rect = rig.rectify_points(p_strike, "left")
+        C = triangulate(p_rect, [d_strike], rig)[0]  # centreline point (or the matched point, "none")
         r_mm = tgt.body_width_px * C[2] / (2.0 * rig.calibration.left.fx)
-        tangent = self._tangent_3d(path, p_strike_2d, d_strike) if path is not None else None
         X = C.copy()
-        if self.config.depth_correction == "radius":
-            u = -C / Z
+        if cfg.depth_correction == "radius":
+            u = -C / np.linalg.norm(C)
+            if tangent is None and path is not None:
+                tangent = self._tangent_3d(path, p_strike, d_strike)
             if tangent is not None:
                 u = u - (u @ tangent) * tangent
                 u /= np.linalg.norm(u)
             X = C + r_mm * u
         tgt.xyz_mm = X
         tgt.body_width_mm = float(2 * r_mm)
-        if length_3d is not None:
-            tgt.body_length_mm = float(length_3d * 1.0)
+        if length_mm is not None:
+            tgt.body_length_mm = length_mm
         elif sp.body_length_px:
             tgt.body_length_mm = float(sp.body_length_px * C[2] / rig.calibration.left.fx)
         tgt.left_px = project_points(X[None], rig, "left")[0]
         tgt.right_px = project_points(X[None], rig, "right")[0]
         tgt.left_rect_px = p_rect[0]
-        # disparity of the reported (corrected) point
         Xr = X @ rig.R1.T
-        tgt.disparity_px = float(f * rig.baseline_mm / Xr[2])
-        sig_d = float(res.sigma_px[0]) if np.isfinite(res.sigma_px[0]) else 0.3
+        tgt.disparity_px = float(rig.f_rect * rig.baseline_mm / Xr[2])
         tgt.sigma_mm = self._sigma(X, sig_d, tgt.body_width_px)
         if self.robot_from_camera is not None:
             tgt.xyz_robot_mm = self.robot_from_camera[:3, :3] @ X + self.robot_from_camera[:3, 3]
-
-        # hole check: compare with the leaf around the candidate
         if cfg.hole_check:
-            self._hole_check(tgt, grey_l, grey_r, p_strike_2d, path, d_strike, win)
-
+            self._hole_check(tgt, grey_l, grey_r, p_strike, path, d_strike, win)
         z0, z1 = cfg.depth_range_mm
         if not (z0 <= Xr[2] <= z1) and "outside_depth_range" not in tgt.flags:
             tgt.flags.append("outside_depth_range")
@@ -376,30 +413,79 @@ class Locator:
         tgt.fire = fire_decision(tgt, cfg)
         timings["triangulate"] += _ms(t)
 
-    def _refine_3d(self, path, idx, d_samp, ok, p2d, d0, ok0):
-        """3D arc-length midpoint of the skeleton path.
+    def _match_samples(self, tgt, grey_l, grey_r, pts_rect, win):
+        """Match the strike point and the path samples.
 
-        The path is lifted to 3D with the disparity interpolated (along the
-        2D arc length) between the matched samples; the midpoint is taken
-        at half the 3D length. Its disparity is the strike point's own
-        match shifted by the interpolated change along the path.
+        First with the body's core as template (the dorsal texture, which
+        lies on the surface facing the camera); samples whose core is too
+        small or too flat are matched again with the whole mask (plus a
+        margin), which locks onto the silhouette at the centreline's depth.
+        """
+        cfg = self.config
+        inst = tgt.instance if cfg.mask_template else None
+        n = len(pts_rect)
+        is_core = np.zeros(n, bool)
+        res = None
+        if cfg.core_fraction > 0 and inst is not None:
+            erode = max(1, int(round(cfg.core_fraction * tgt.body_width_px / 2)))
+            res = self.match_rect(grey_l, grey_r, pts_rect, win, row_search_px=cfg.row_search_px,
+                                  instance=inst, erode_px=erode)
+            is_core = np.asarray(res.valid, bool).copy()
+        if res is None or not is_core.all():
+            res2 = self.match_rect(grey_l, grey_r, pts_rect, win, row_search_px=cfg.row_search_px, instance=inst)
+            res = res2 if res is None else _merge(res, res2, ~is_core)
+        d = np.asarray(res.disparity_px, float).copy()
+        valid = np.asarray(res.valid, bool)
+        sig = np.where(np.isfinite(res.sigma_px), res.sigma_px, 0.5)
+        return res, d, valid, sig, is_core
+
+    def _to_centreline(self, pts_rect, d, r_px, is_core):
+        """Disparities of the centreline behind each sample.
+
+        A core match sees the body surface facing the camera: the centreline
+        lies one radius (plus ``core_depth_bias`` radii) farther along the
+        viewing ray. A silhouette match already sees the centreline's depth.
         """
         rig = self.rig
-        s_path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-        s_samp = s_path[idx][ok]
-        d_path = np.interp(s_path, s_samp, d_samp[ok])
+        out = d.copy()
+        if not is_core.any():
+            return out
+        P = triangulate(pts_rect[is_core], d[is_core], rig)
+        dist = np.linalg.norm(P, axis=1)
+        r_mm = r_px * P[:, 2] / rig.calibration.left.fx
+        scale = (dist + r_mm * (1.0 + self.config.core_depth_bias)) / dist
+        out[is_core] = d[is_core] / scale
+        return out
+
+    def _refine_3d(self, path, s_path, fit):
+        """3D arc-length midpoint of the skeleton path.
+
+        The path is lifted to 3D with the disparity profile fitted along its
+        2D arc length; the strike point is taken at half the 3D length, and
+        its disparity from the same profile (which averages the noise of all
+        the matched samples).
+        """
+        rig = self.rig
+        d_path = fit(s_path)[0]
         P3 = triangulate(rig.rectify_points(path, "left"), d_path, rig)
         seg3 = np.linalg.norm(np.diff(P3, axis=0), axis=1)
+        tangent = None
         if not (np.all(np.isfinite(seg3)) and seg3.sum() > 0):
-            return p2d, float(d0) if ok0 else np.nan, None
-        p_mid = midpoint_along(path, seg3)
-        cum3 = np.concatenate([[0.0], np.cumsum(seg3)])
-        s_mid = float(np.interp(cum3[-1] / 2, cum3, s_path))
-        k0 = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
-        d_mid = float(np.interp(s_mid, s_samp, d_samp[ok]))
-        if ok0:
-            d_mid = float(d0) + d_mid - float(np.interp(s_path[k0], s_samp, d_samp[ok]))
-        return p_mid, d_mid, float(seg3.sum())
+            s_mid = s_path[-1] / 2
+            p_mid = midpoint_along(path, np.diff(s_path))
+            length = None
+        else:
+            p_mid = midpoint_along(path, seg3)
+            cum3 = np.concatenate([[0.0], np.cumsum(seg3)])
+            s_mid = float(np.interp(cum3[-1] / 2, cum3, s_path))
+            length = float(seg3.sum())
+            h = max(3.0, 0.1 * s_path[-1])
+            a = np.array([np.interp(s_mid - h, s_path, P3[:, k]) for k in range(3)])
+            b = np.array([np.interp(s_mid + h, s_path, P3[:, k]) for k in range(3)])
+            if np.linalg.norm(b - a) > 0:
+                tangent = (b - a) / np.linalg.norm(b - a)
+        d_mid, sd_mid = fit(np.array([s_mid]))
+        return p_mid, float(d_mid[0]), float(sd_mid[0]), length, tangent
 
     def _tangent_3d(self, path, p2d, d) -> NDArray | None:
         if path is None or len(path) < 3:
@@ -457,6 +543,57 @@ class Locator:
         from .results import to_result_dict
         det = self.locate(left, right, instances=instances)
         return to_result_dict(det, left_image=left_image, right_image=right_image, include_masks=include_masks)
+
+
+def _merge(a, b, take_b):
+    """Per-point choice between two MatchResults (``take_b``: from ``b``)."""
+    from dataclasses import fields
+    kw = {}
+    for f in fields(a):
+        va, vb = np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name))
+        m = take_b.reshape((-1,) + (1,) * (va.ndim - 1))
+        kw[f.name] = np.where(m, vb, va)
+    return type(a)(**kw)
+
+
+def _fit_profile(s, d, sigma, *, max_degree: int = 2):
+    """Weighted polynomial fit of disparity along the arc length, with one outlier pass.
+
+    Returns ``f(s) -> (d, sigma_d)`` or None when fewer than 3 samples.
+    The degree is at most 2 and at most ``n - 2``; ``sigma_d`` comes from
+    the fit's covariance, scaled up by the residuals when they exceed the
+    per-sample sigmas.
+    """
+    s, d, sigma = (np.asarray(v, float) for v in (s, d, sigma))
+    ok = np.isfinite(d) & np.isfinite(s)
+    s, d, sigma = s[ok], d[ok], np.maximum(sigma[ok], 0.02)
+    if len(s) < 3:
+        return None
+    scale = max(float(np.ptp(s)), 1.0)
+    centre = float(np.mean(s))
+    for _ in range(2):
+        deg = int(min(max_degree, len(s) - 2))
+        A = np.vander((s - centre) / scale, deg + 1)
+        w = 1.0 / sigma
+        coef, *_ = np.linalg.lstsq(A * w[:, None], d * w, rcond=None)
+        resid = d - A @ coef
+        mad = 1.4826 * float(np.median(np.abs(resid))) + 1e-6
+        bad = np.abs(resid) > max(4 * mad, 3 * np.median(sigma))
+        if not bad.any() or len(s) - bad.sum() < 3:
+            break
+        s, d, sigma = s[~bad], d[~bad], sigma[~bad]
+    deg = len(coef) - 1
+    A = np.vander((s - centre) / scale, deg + 1)
+    W = 1.0 / sigma ** 2
+    cov = np.linalg.pinv((A * W[:, None]).T @ A)
+    dof = len(s) - deg - 1
+    chi2 = float(np.sum(resid[:len(s)] ** 2 * W[:len(resid)])) / dof if dof > 0 and len(resid) == len(s) else 1.0
+    cov = cov * max(chi2, 1.0)
+
+    def f(x):
+        B = np.vander((np.asarray(x, float) - centre) / scale, deg + 1)
+        return B @ coef, np.sqrt(np.einsum("ij,jk,ik->i", B, cov, B))
+    return f
 
 
 def fire_decision(tgt: Target, cfg: LocatorConfig) -> bool:

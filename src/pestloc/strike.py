@@ -1,0 +1,614 @@
+"""The 2D strike point of a larva mask: skeleton path, arc-length midpoint, body width.
+
+Pipeline (``rule="skeleton_midpoint"``, the default):
+
+1. Keep the largest 8-connected component of the mask (flag ``fragmented``
+   when there were more), fill holes smaller than half the body width
+   (segmentation pin-holes); a hole that remains makes the larva ``curled``.
+2. Thin it (:func:`pestloc.skeleton.thin`).
+3. Take the longest end-to-end path through the skeleton pixels (the graph
+   diameter, edge lengths 1 and sqrt(2)), ordered from one end point to the
+   other: this drops any branch that the thinning left.
+4. Its Freeman chain code and chain length (diagonal steps sqrt(2)) are
+   reported; the arc length used for the midpoint is, by default, that of the
+   path smoothed with a Gaussian (sigma 2 samples), because the chain length
+   over-counts by up to 8 % depending on the direction (22.5 deg runs) and a
+   larva whose two halves run in different directions would get a biased
+   midpoint (``arclength="freeman"`` uses the chain length instead).
+5. The skeleton stops short of the body's ends by about half a body width.
+   Both ends are extended along their end direction to the mask boundary
+   (where the bilinearly interpolated mask crosses 0.5). For a tube with
+   round ends this adds the same length r at both ends, so the midpoint stays
+   that of the centreline, and the path's length is the body length tip to
+   tip.
+6. The point at half the arc length, interpolated between the two path
+   samples around it (:func:`midpoint_along`), is moved across the body to the
+   middle of the chords through it (normals to the path; their mean length
+   is the body width, measured between the 0.5-crossings of the bilinear mask,
+   so a run of w pixels measures w).
+
+Other rules: ``"min_enclosing_circle"`` (centre of ``cv2.minEnclosingCircle``
+of the mask pixels, as a greenhouse spray robot paper uses) and
+``"centroid"`` (mean of the mask pixels); the path, length and width are
+still reported (the width at the path point nearest to the rule's point).
+
+Flags (never silent failure):
+
+- ``curled``: the mask has a hole (the skeleton is a loop). The body path is
+  then the tail, if the skeleton has one, followed by the loop traversed once
+  from where the ring closes: the tail's junction, or for a bare ring the
+  narrowest point of the ring (where head and tail touch). The strike point
+  is the arc-length midpoint of that path, on the body, never in the ring's
+  hole (every ``skeleton_midpoint`` result is checked to lie on the mask,
+  else the nearest skeleton pixel on the mask is used).
+- ``truncated``: the mask touches an image border (see ``touches_border``).
+- ``too_small``: the skeleton path is shorter than
+  ``min_length_over_width`` (2) body widths: the point is the centroid.
+- ``fragmented``: the mask had several components; only the largest is used.
+
+An empty mask raises ``ValueError``; a one-pixel mask returns that pixel
+with ``too_small``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+from .skeleton import THIN_METHODS, _as_mask, thin
+
+__all__ = ["RULES", "StrikeConfig", "StrikePoint2D", "chain_length", "freeman_chain_code",
+           "midpoint_along", "strike_point"]
+
+RULES = ("skeleton_midpoint", "min_enclosing_circle", "centroid")
+_ARCLENGTHS = ("smoothed", "freeman")
+_SIDES = ("left", "right", "top", "bottom")
+_PAD = 3
+SQRT2 = math.sqrt(2.0)
+# Freeman codes, image axes (x right, y down): 0 = E, 1 = NE (up-right), 2 = N, ... 7 = SE.
+_FREEMAN_STEPS_XY = ((1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1))
+
+
+@dataclass(frozen=True)
+class StrikeConfig:
+    """Options of :func:`strike_point`.
+
+    Attributes
+    ----------
+    rule : {"skeleton_midpoint", "min_enclosing_circle", "centroid"}
+        How the strike point is chosen (module docstring).
+    thinning : {"improved", "zhang_suen"}
+        Thinning method, see :func:`pestloc.skeleton.thin`.
+    arclength : {"smoothed", "freeman"}
+        Arc length of the path: Euclidean along the Gaussian-smoothed path
+        (default) or the Freeman chain length of the pixel path.
+    smoothing_sigma_px : float
+        Sigma of the path smoothing, in path samples (about pixels).
+    extend_ends : bool
+        Extend the path at both ends to the mask boundary.
+    centre_across : bool
+        Move the midpoint to the middle of the chords across the body.
+    min_length_over_width : float
+        Below this skeleton length / body width the centroid is used (``too_small``).
+    min_hole_over_width : float
+        Holes whose equivalent diameter is below this fraction of the body
+        width are filled before thinning (segmentation pin-holes, not a curl).
+    """
+
+    rule: Literal["skeleton_midpoint", "min_enclosing_circle", "centroid"] = "skeleton_midpoint"
+    thinning: Literal["improved", "zhang_suen"] = "improved"
+    arclength: Literal["smoothed", "freeman"] = "smoothed"
+    smoothing_sigma_px: float = 2.0
+    extend_ends: bool = True
+    centre_across: bool = True
+    min_length_over_width: float = 2.0
+    min_hole_over_width: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise ValueError(f"rule must be one of {sorted(RULES)}, got {self.rule!r}")
+        if self.thinning not in THIN_METHODS:
+            raise ValueError(f"thinning must be one of {sorted(THIN_METHODS)}, got {self.thinning!r}")
+        if self.arclength not in _ARCLENGTHS:
+            raise ValueError(f"arclength must be one of {sorted(_ARCLENGTHS)}, got {self.arclength!r}")
+        for name in ("smoothing_sigma_px", "min_length_over_width", "min_hole_over_width"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"`{name}` must be finite and >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class StrikePoint2D:
+    """The 2D strike point of one mask, in the crop's pixel coordinates.
+
+    Attributes
+    ----------
+    point_xy : (2,) ndarray of float
+        Strike point ``(x, y)``; integer values are pixel centres.
+    body_width_px : float
+        Body width across the path at the strike point (px).
+    body_length_px : float
+        Length of the (end-extended) path, tip to tip (px).
+    path_xy : (N, 2) ndarray of float
+        Ordered body path ``(x, y)`` (smoothed skeleton path plus the end
+        extensions), the one whose arc length gives the midpoint.
+    arclength_px : (N,) ndarray of float
+        Cumulative arc length along ``path_xy``, from 0 to ``body_length_px``.
+    flags : tuple of str
+        Any of ``curled``, ``truncated``, ``too_small``, ``fragmented``.
+    skeleton : (H, W) ndarray of bool
+        The thinned mask.
+    chain_code : (M,) ndarray of int8
+        Freeman chain code of the skeleton pixel path (before smoothing and
+        extension); 0 = +x, 2 = -y (up), 4 = -x, 6 = +y.
+    skeleton_length_px : float
+        Chain length of that pixel path (diagonal steps sqrt(2)).
+    rule : str
+        The rule that produced ``point_xy`` (``"centroid"`` when ``too_small``).
+    """
+
+    point_xy: NDArray[np.float64]
+    body_width_px: float
+    body_length_px: float
+    path_xy: NDArray[np.float64]
+    arclength_px: NDArray[np.float64]
+    flags: tuple[str, ...]
+    skeleton: NDArray[np.bool_]
+    chain_code: NDArray[np.int8]
+    skeleton_length_px: float
+    rule: str
+
+
+# ----------------------------------------------------------------------------- chain code
+def freeman_chain_code(path_xy: NDArray[np.float64]) -> NDArray[np.int8]:
+    """8-direction Freeman chain code of a pixel path.
+
+    Parameters
+    ----------
+    path_xy : (N, 2) array_like of int or float
+        Consecutive 8-neighbour pixel centres ``(x, y)``.
+
+    Returns
+    -------
+    codes : (N - 1,) ndarray of int8
+        0 = +x (east), 1 = +x-y (north-east, y points down), 2 = -y, ... 7 = +x+y.
+
+    Examples
+    --------
+    >>> freeman_chain_code([[0, 0], [1, 0], [2, -1], [2, 0]])
+    array([0, 1, 6], dtype=int8)
+    """
+    p = np.asarray(path_xy, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"`path_xy` must have shape (N, 2), got {p.shape}")
+    steps = np.diff(p, axis=0)
+    if steps.size and not (np.all(np.isin(steps, (-1.0, 0.0, 1.0))) and np.all(np.abs(steps).sum(1) > 0)):
+        raise ValueError("`path_xy` must step between 8-neighbour pixels")
+    lut = np.full((3, 3), -1, dtype=np.int8)
+    for code, (dx, dy) in enumerate(_FREEMAN_STEPS_XY):
+        lut[dx + 1, dy + 1] = code
+    return lut[steps[:, 0].astype(int) + 1, steps[:, 1].astype(int) + 1]
+
+
+def chain_length(codes: NDArray[np.int8]) -> float:
+    """Length of a Freeman chain: even codes count 1, odd (diagonal) codes sqrt(2).
+
+    >>> round(chain_length([0, 1, 6]), 4)
+    3.4142
+    """
+    c = np.asarray(codes, dtype=int)
+    n_odd = int(np.count_nonzero(c % 2))
+    return float(c.size - n_odd + SQRT2 * n_odd)
+
+
+# ----------------------------------------------------------------------------- midpoint
+def midpoint_along(path_xy: NDArray[np.float64],
+                   weights_or_arclength: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The point at half the total length of a path, interpolated between its samples.
+
+    Parameters
+    ----------
+    path_xy : (N, D) array_like of float
+        Ordered path samples, e.g. ``(x, y)`` pixels or 3D points; N >= 1.
+    weights_or_arclength : (N - 1,) or (N,) array_like of float
+        Either per-segment lengths (``N - 1`` values >= 0, in any unit, e.g.
+        the 3D lengths of the segments of a pixel path) or the cumulative arc
+        length at each sample (``N`` non-decreasing values).
+
+    Returns
+    -------
+    point : (D,) ndarray of float
+        The path point where the cumulative length reaches half the total,
+        linearly interpolated inside its segment (``path_xy[0]`` for a path
+        of zero length).
+
+    Examples
+    --------
+    >>> path = np.array([[0., 0.], [1., 0.], [2., 0.], [2., 5.]])
+    >>> midpoint_along(path, [1., 1., 5.])
+    array([2. , 1.5])
+    >>> midpoint_along(path, [0., 1., 2., 7.])
+    array([2. , 1.5])
+    """
+    p = np.asarray(path_xy, dtype=float)
+    if p.ndim != 2 or p.shape[0] < 1:
+        raise ValueError(f"`path_xy` must have shape (N, D) with N >= 1, got {p.shape}")
+    w = np.asarray(weights_or_arclength, dtype=float).ravel()
+    n = p.shape[0]
+    if w.size == n - 1:
+        seg = w
+    elif w.size == n:
+        seg = np.diff(w)
+    else:
+        raise ValueError(f"`weights_or_arclength` must have N-1={n - 1} segment lengths or N={n} "
+                         f"cumulative lengths, got {w.size}")
+    if not np.all(np.isfinite(seg)) or np.any(seg < 0):
+        raise ValueError("`weights_or_arclength` must be finite segment lengths >= 0 "
+                         "(or a non-decreasing cumulative arc length)")
+    if n == 1 or seg.sum() <= 0:
+        return p[0].copy()
+    return _interp_at(p, np.concatenate([[0.0], np.cumsum(seg)]), float(seg.sum()) / 2)
+
+
+def _interp_at(p: NDArray[np.float64], cum: NDArray[np.float64], s: float) -> NDArray[np.float64]:
+    s = min(max(s, cum[0]), cum[-1])
+    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+    seg = cum[i + 1] - cum[i]
+    f = (s - cum[i]) / seg if seg > 0 else 0.0
+    return p[i] + f * (p[i + 1] - p[i])
+
+
+# ----------------------------------------------------------------------------- graph
+def _skeleton_graph(skel: NDArray[np.bool_]):
+    rows, cols = np.nonzero(skel)
+    n = rows.size
+    index = -np.ones(skel.shape, dtype=np.int64)
+    index[rows, cols] = np.arange(n)
+    src, dst, wts = [], [], []
+    for dr, dc, wt in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, SQRT2), (1, -1, SQRT2)):
+        r2, c2 = rows + dr, cols + dc
+        ok = (r2 < skel.shape[0]) & (c2 >= 0) & (c2 < skel.shape[1])
+        j = np.full(n, -1)
+        j[ok] = index[r2[ok], c2[ok]]
+        keep = j >= 0
+        src.append(np.arange(n)[keep])
+        dst.append(j[keep])
+        wts.append(np.full(int(keep.sum()), wt))
+    s, d, w = (np.concatenate(x) for x in (src, dst, wts))
+    g = coo_matrix((np.concatenate([w, w]), (np.concatenate([s, d]), np.concatenate([d, s]))),
+                   shape=(n, n)).tocsr()
+    return rows, cols, g
+
+
+def _backtrack(pred: NDArray[np.int32], a: int, b: int) -> list[int]:
+    out = [b]
+    while out[-1] != a:
+        out.append(int(pred[out[-1]]))
+    return out[::-1]
+
+
+def _longest_path(g, nodes: NDArray[np.int64]) -> list[int]:
+    """Graph diameter path (double sweep, exact on trees) among ``nodes``."""
+    if nodes.size == 1:
+        return [int(nodes[0])]
+    d0 = dijkstra(g, indices=int(nodes[0]))
+    a = int(nodes[np.argmax(np.where(np.isfinite(d0[nodes]), d0[nodes], -1))])
+    da, pred = dijkstra(g, indices=a, return_predecessors=True)
+    b = int(nodes[np.argmax(np.where(np.isfinite(da[nodes]), da[nodes], -1))])
+    return _backtrack(pred, a, b)
+
+
+def _curled_path(g, edt_at: NDArray[np.float64]) -> list[int]:
+    """Tail (if any) + loop once from where the ring closes; node ids."""
+    n = g.shape[0]
+    deg = np.diff(g.indptr)
+    alive = np.ones(n, dtype=bool)
+    adj = [g.indices[g.indptr[i]:g.indptr[i + 1]] for i in range(n)]
+    stack = [i for i in range(n) if deg[i] <= 1]
+    deg = deg.copy()
+    while stack:
+        i = stack.pop()
+        if not alive[i]:
+            continue
+        alive[i] = False
+        for j in adj[i]:
+            if alive[j]:
+                deg[j] -= 1
+                if deg[j] <= 1:
+                    stack.append(j)
+    core = np.flatnonzero(alive)
+    if core.size < 3:
+        return _longest_path(g, np.arange(n))
+    tail: list[int] = []
+    attach = [i for i in core if any(not alive[j] for j in adj[i])]
+    if attach:
+        # The longest tree hanging off the core: its root is where the ring closes.
+        tree = ~alive
+        best = (-1.0, None, None)
+        for root in attach:
+            keep = tree.copy()
+            keep[root] = True
+            sub = g[keep][:, keep]
+            ids = np.flatnonzero(keep)
+            r = int(np.searchsorted(ids, root))
+            d, pred = dijkstra(sub, indices=r, return_predecessors=True)
+            d[~np.isfinite(d)] = -1
+            far = int(np.argmax(d))
+            if d[far] > best[0]:
+                best = (d[far], root, [int(ids[k]) for k in _backtrack(pred, r, far)][::-1])
+        closing = int(best[1])
+        tail = best[2][:-1]
+    else:
+        closing = int(core[np.argmin(edt_at[core])])
+    sub = g[alive][:, alive]
+    ids = core
+    c = int(np.searchsorted(ids, closing))
+    d, pred = dijkstra(sub, indices=c, return_predecessors=True)
+    d[~np.isfinite(d)] = -1
+    far = int(np.argmax(d))
+    first = _backtrack(pred, c, far)
+    blocked = np.zeros(ids.size, dtype=bool)
+    blocked[first[1:-1]] = True
+    keep = ~blocked
+    sub2 = sub[keep][:, keep]
+    ids2 = np.flatnonzero(keep)
+    d2, pred2 = dijkstra(sub2, indices=int(np.searchsorted(ids2, far)), return_predecessors=True)
+    c2 = int(np.searchsorted(ids2, c))
+    loop = [int(ids[k]) for k in first]
+    if np.isfinite(d2[c2]) and len(first) > 2:
+        back = _backtrack(pred2, int(np.searchsorted(ids2, far)), c2)
+        loop += [int(ids[ids2[k]]) for k in back[1:]]
+    return tail + loop
+
+
+# ----------------------------------------------------------------------------- geometry
+class _Sampler:
+    """Bilinear samples of the (padded) mask at (x, y) points of the padded frame."""
+
+    def __init__(self, mask: NDArray[np.bool_]):
+        self.f = mask.astype(np.float32)
+
+    def __call__(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        return ndimage.map_coordinates(self.f, [xy[..., 1].ravel(), xy[..., 0].ravel()], order=1,
+                                       mode="constant", cval=0.0).reshape(xy.shape[:-1])
+
+
+def _exit_distance(sample: _Sampler, origins: NDArray[np.float64], dirs: NDArray[np.float64],
+                   max_t: float, step: float = 0.1) -> NDArray[np.float64]:
+    """Distance along each ray to where the bilinear mask first drops below 0.5."""
+    t = np.arange(0.0, max_t + step, step)
+    pts = origins[:, None, :] + t[None, :, None] * dirs[:, None, :]
+    v = sample(pts)
+    below = v < 0.5
+    first = np.where(below.any(axis=1), below.argmax(axis=1), len(t) - 1)
+    k = np.maximum(first, 1)
+    v0 = v[np.arange(len(k)), k - 1]
+    v1 = v[np.arange(len(k)), k]
+    frac = np.where(v0 - v1 > 1e-9, (v0 - 0.5) / np.maximum(v0 - v1, 1e-9), 0.0)
+    out = t[k - 1] + np.clip(frac, 0, 1) * step
+    out[first == 0] = 0.0
+    return out
+
+
+def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    n = float(np.hypot(v[0], v[1]))
+    return v / n if n > 0 else np.array([1.0, 0.0])
+
+
+def _interp_many(path: NDArray[np.float64], cum: NDArray[np.float64],
+                 s: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.column_stack([np.interp(s, cum, path[:, k]) for k in range(path.shape[1])])
+
+
+def _cross_chords(sample: _Sampler, path, cum, s_mid: float, width0: float):
+    """Mean lateral offset (along the normal at s_mid), mean width of 9 chords over +-w/2,
+    and that normal. The chords are normal to the path (tangent over +-w/2)."""
+    h = max(1.0, width0 / 2)
+    s = s_mid + np.linspace(-h, h, 9)
+    s = s[(s >= cum[0]) & (s <= cum[-1]) | (s == s_mid)]
+    p = _interp_many(path, cum, s)
+    t = _interp_many(path, cum, s + h) - _interp_many(path, cum, s - h)
+    norm = np.hypot(t[:, 0], t[:, 1])
+    t = np.where(norm[:, None] > 0, t / np.maximum(norm, 1e-12)[:, None], [1.0, 0.0])
+    nrm = np.column_stack([-t[:, 1], t[:, 0]])
+    dist = _exit_distance(sample, np.concatenate([p, p]), np.concatenate([nrm, -nrm]), 2 * width0 + 6)
+    d_pos, d_neg = dist[:len(s)], dist[len(s):]
+    n_mid = nrm[int(np.argmin(np.abs(s - s_mid)))]
+    return float(np.mean((d_pos - d_neg) / 2)), float(np.mean(d_pos + d_neg)), n_mid
+
+
+def _border_touch(mask: NDArray[np.bool_], touches_border) -> bool:
+    if isinstance(touches_border, (bool, np.bool_)):
+        sides = _SIDES if touches_border else ()
+    else:
+        sides = tuple(touches_border)
+        bad = [s for s in sides if s not in _SIDES]
+        if bad:
+            raise ValueError(f"`touches_border` sides must be among {list(_SIDES)}, got {bad}")
+    edge = {"left": mask[:, 0], "right": mask[:, -1], "top": mask[0, :], "bottom": mask[-1, :]}
+    return any(edge[s].any() for s in sides)
+
+
+# ----------------------------------------------------------------------------- main
+def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConfig(), *,
+                 touches_border: bool | Iterable[str] = False) -> StrikePoint2D:
+    """Strike point, body path, width and length of one larva mask.
+
+    Parameters
+    ----------
+    mask_crop : (H, W) ndarray of bool
+        The larva's mask, a (tight or padded) crop; nonzero = larva.
+    config : StrikeConfig
+        Rule, thinning method and options.
+    touches_border : bool or iterable of {"left", "right", "top", "bottom"}
+        Which sides of the crop lie on the image border (``True``: all four).
+        A mask with pixels on such a side is cut by the image: ``truncated``.
+
+    Returns
+    -------
+    StrikePoint2D
+        In the crop's pixel coordinates (pixel centres are integers).
+
+    Raises
+    ------
+    ValueError
+        If ``mask_crop`` is not 2-D or has no foreground pixel.
+
+    Examples
+    --------
+    >>> mask = np.zeros((12, 40), dtype=bool); mask[3:9, 4:34] = True   # 6 x 30 px bar
+    >>> sp = strike_point(mask)
+    >>> sp.point_xy.round(2), round(sp.body_width_px, 2), round(sp.body_length_px, 1), sp.flags
+    (array([18.5,  5.5]), 6.0, 30.0, ())
+    """
+    mask = _as_mask(mask_crop, "mask_crop")
+    if not isinstance(config, StrikeConfig):
+        raise TypeError(f"`config` must be a StrikeConfig, got {type(config).__name__}")
+    if not mask.any():
+        raise ValueError("`mask_crop` is empty: no foreground pixel")
+    flags: list[str] = []
+    n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n_lab > 2:
+        flags.append("fragmented")
+        mask = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if _border_touch(mask, touches_border):
+        flags.append("truncated")
+
+    pm = np.pad(mask, _PAD)
+    pm_in = pm
+    edt = cv2.distanceTransform(pm.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    width0 = max(2.0 * float(edt.max()) - 1.0, 1.0)
+    # Holes: fill pin-holes, keep real ones (curled larva).
+    n_bg, bg_lab, bg_stats, _ = cv2.connectedComponentsWithStats((~pm).astype(np.uint8), connectivity=4)
+    curled = False
+    min_hole_area = math.pi / 4 * (config.min_hole_over_width * width0) ** 2
+    for k in range(1, n_bg):
+        if bg_lab[0, 0] == k:
+            continue
+        if bg_stats[k, cv2.CC_STAT_AREA] < min_hole_area:
+            pm = pm | (bg_lab == k)
+        else:
+            curled = True
+    if curled:
+        flags.append("curled")
+
+    skel_p = thin(pm, config.thinning)
+    rows, cols, g = _skeleton_graph(skel_p)
+    _, comp = connected_components(g, directed=False)
+    biggest = np.flatnonzero(comp == np.argmax(np.bincount(comp)))
+    edt_nodes = edt[rows, cols].astype(float)
+    if curled:
+        sub_ids = biggest
+        sub = g[sub_ids][:, sub_ids]
+        order = [int(sub_ids[k]) for k in _curled_path(sub, edt_nodes[sub_ids])]
+    else:
+        order = _longest_path(g, biggest)
+    pix = np.column_stack([cols[order], rows[order]]).astype(float)  # padded frame
+    closed = curled and len(order) > 2 and abs(pix[0] - pix[-1]).max() <= 1 and not _has_tail(order, g)
+    codes = freeman_chain_code(pix) if len(pix) > 1 else np.zeros(0, np.int8)
+    skel_len = chain_length(codes)
+
+    # Arc length: smoothed path (default) or Freeman chain.
+    if config.arclength == "smoothed" and len(pix) >= 3 and config.smoothing_sigma_px > 0:
+        sigma = min(config.smoothing_sigma_px, max(0.5, width0 / 2))  # thin bodies: less
+        path = ndimage.gaussian_filter1d(pix, sigma, axis=0, mode="wrap" if closed else "nearest")
+    else:
+        path = pix.copy()
+    sample = _Sampler(pm)
+    if config.extend_ends and len(path) >= 2:
+        path = _extend_ends(path, sample, width0, extend_start=not curled or not closed,
+                            extend_end=not curled)
+    seg = np.hypot(*np.diff(path, axis=0).T) if len(path) > 1 else np.zeros(0)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(cum[-1])
+
+    rule = config.rule
+    mask_pts = np.column_stack(np.nonzero(pm)[::-1]).astype(float)
+    centroid = mask_pts.mean(axis=0)
+    if skel_len < config.min_length_over_width * width0 and not curled:
+        flags.append("too_small")
+        rule = "centroid"
+    if rule == "skeleton_midpoint":
+        s_mid = total / 2
+        point = _interp_at(path, cum, s_mid) if len(path) >= 2 else path[0].copy()
+    else:
+        if rule == "centroid":
+            point = centroid
+        else:
+            (cx, cy), _ = cv2.minEnclosingCircle(mask_pts.astype(np.float32))
+            point = np.array([cx, cy], dtype=float)
+        s_mid = float(cum[np.argmin(np.hypot(*(path - point).T))]) if len(path) >= 2 else 0.0
+    if len(path) >= 2:
+        offset, width, n_mid = _cross_chords(sample, path, cum, s_mid, width0)
+        if rule == "skeleton_midpoint" and config.centre_across and n_mid is not None:
+            point = point + offset * n_mid
+    else:
+        width = _small_width(sample, pm, point, width0)
+    if rule == "skeleton_midpoint" and not _on_mask(pm_in, point):
+        # Only on ragged bodies about a pixel wide (smoothing) or at a filled pin-hole can
+        # the point miss the mask: take the nearest skeleton pixel on the mask as given.
+        on = pm_in[pix[:, 1].astype(int), pix[:, 0].astype(int)]
+        cand = pix[on] if on.any() else pix
+        point = cand[int(np.argmin(np.hypot(*(cand - point).T)))].copy()
+    skel = skel_p[_PAD:-_PAD, _PAD:-_PAD]
+    return StrikePoint2D(point_xy=np.asarray(point, float) - _PAD, body_width_px=float(width),
+                         body_length_px=total, path_xy=path - _PAD, arclength_px=cum,
+                         flags=tuple(flags), skeleton=skel, chain_code=codes,
+                         skeleton_length_px=skel_len, rule=rule)
+
+
+def _on_mask(mask: NDArray[np.bool_], point_xy) -> bool:
+    x, y = (int(round(float(v))) for v in point_xy)
+    return bool(0 <= y < mask.shape[0] and 0 <= x < mask.shape[1] and mask[y, x])
+
+
+def _has_tail(order: list[int], g) -> bool:
+    deg = np.diff(g.indptr)
+    return bool(deg[order[0]] == 1)
+
+
+def _extend_ends(path, sample: _Sampler, width0: float, *, extend_start: bool, extend_end: bool):
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    back = float(np.clip(width0 / 2, 2.0, max(total / 4, 1e-6)))
+    out = [path]
+    ends = []
+    for at_start in (True, False):
+        if not (extend_start if at_start else extend_end):
+            ends.append(None)
+            continue
+        if total <= 0:
+            ends.append(None)
+            continue
+        p_end = path[0] if at_start else path[-1]
+        p_in = _interp_at(path, cum, back if at_start else total - back)
+        d = _unit(p_end - p_in)
+        t = _exit_distance(sample, p_end[None], d[None], width0 + 6)[0]
+        ends.append(p_end + t * d if t > 1e-3 else None)
+    if ends[0] is not None:
+        out.insert(0, ends[0][None])
+    if ends[1] is not None:
+        out.append(ends[1][None])
+    return np.concatenate(out, axis=0)
+
+
+def _small_width(sample: _Sampler, pm: NDArray[np.bool_], point, width0: float) -> float:
+    pts = np.column_stack(np.nonzero(pm)[::-1]).astype(float)
+    if len(pts) >= 3:
+        _, vec = np.linalg.eigh(np.cov(pts.T))
+        nrm = vec[:, 0]  # minor axis: across the body
+    else:
+        nrm = np.array([0.0, 1.0])
+    p = np.asarray(point, float)
+    dist = _exit_distance(sample, np.array([p, p]), np.array([nrm, -nrm]), 2 * width0 + 6)
+    return float(dist.sum())
