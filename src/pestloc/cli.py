@@ -49,7 +49,7 @@ for _name in _COMMANDS:
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (used by tests and the console script)."""
     try:
-        app(args=argv, standalone_mode=False)
+        rc = app(args=argv, standalone_mode=False)
     except PestLocError as e:
         typer.echo(f"error: {e}", err=True)
         return 2
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             e.show()
             return e.exit_code
         raise
-    return 0
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":

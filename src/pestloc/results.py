@@ -1,4 +1,4 @@
-"""`Detections` -> the RESULT.json schema of INTERFACES.md (and back to masks)."""
+"""`Detections` -> the RESULT.json schema of INTERFACES.md (masks decode with `evaluation.decode_rle`)."""
 
 from __future__ import annotations
 
@@ -38,13 +38,6 @@ def _runs(lin: NDArray[np.int64], total: int) -> list[int]:
     out[2:-1:2] = starts[1:] - ends[:-1]
     out[-1] = total - ends[-1]
     return [int(v) for v in out]
-
-
-def rle_to_mask(rle: dict) -> NDArray[np.bool_]:
-    r = dict(rle)
-    if isinstance(r["counts"], str):
-        r["counts"] = r["counts"].encode("ascii")
-    return mask_utils.decode(r).astype(bool)
 
 
 def _num(v, nd=3):

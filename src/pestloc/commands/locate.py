@@ -73,7 +73,8 @@ def locate(
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics)
     lp, rp = Path(left), Path(right)
-    if lp.is_file() and rp.is_file():
+    many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
+    if not many:
         result, det, imgs = locate_pair(locator, lp, rp, truth=truth)
         io.write_json(out, result)
         if csv_out:

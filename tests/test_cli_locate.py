@@ -1,0 +1,125 @@
+"""`pestloc locate` and `pestloc demo` from the command line (in-process)."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from pestloc import io
+from pestloc.cli import main
+from pestloc.synthetic import PRESETS, write_dataset
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scenes")
+    dirs = write_dataset(root, n_scenes=3, seed=5, config=PRESETS["default"], roi=(900, 500, 1200, 900),
+                         n_larvae=2, progress=False)
+    return root, dirs
+
+
+def _one_line_error(capsys, *needles):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and err[-1].startswith("error:"), err
+    for n in needles:
+        assert n in err[-1], err[-1]
+    assert not any("Traceback" in line for line in err)
+
+
+def test_locate_one_pair(tmp_path, data, capsys):
+    _, dirs = data
+    d = dirs[0]
+    out = tmp_path / "r.json"
+    rc = main(["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(d / "calib.json"),
+               "--out", str(out), "--csv", str(tmp_path / "t.csv"), "--annotate", str(tmp_path / "ann")])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["format"] == "pestloc.result/1" and r["left_image"].endswith("left.png")
+    assert r["timings_ms"]["decode"] > 0 and r["timings_ms"]["total"] > 0
+    rows = (tmp_path / "t.csv").read_text().splitlines()
+    assert len(rows) == 1 + len(r["targets"])
+    assert (tmp_path / "ann" / "left_left_annotated.png").is_file()
+
+
+def test_locate_truth_segmenter_and_extrinsics(tmp_path, data):
+    _, dirs = data
+    d = next(d for d in dirs if any(g["visible_px"] > 500 for g in json.loads((d / "gt.json").read_text())["larvae"]))
+    ext = tmp_path / "robot.json"
+    M = np.eye(4)
+    M[:3, 3] = [1, 2, 3]
+    ext.write_text(json.dumps({"format": "pestloc.extrinsics/1", "robot_from_camera": M.tolist(), "units": "mm"}))
+    out = tmp_path / "r.json"
+    rc = main(["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(d / "calib.json"),
+               "--segmenter", "truth", "--extrinsics", str(ext), "--out", str(out)])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    gt = json.loads((d / "gt.json").read_text())
+    assert len(r["targets"]) == sum(1 for g in gt["larvae"] if g["visible_px"] > 0)
+    t = next(t for t in r["targets"] if t["xyz_mm"])
+    np.testing.assert_allclose(t["xyz_robot_mm"], np.add(t["xyz_mm"], [1, 2, 3]), atol=2e-3)
+
+
+def test_batch_keeps_going_past_a_bad_pair(tmp_path, data, capsys):
+    _, dirs = data
+    L, R = tmp_path / "L", tmp_path / "R"
+    L.mkdir()
+    R.mkdir()
+    for i, d in enumerate(dirs):
+        shutil.copy(d / "left.png", L / f"p{i}.png")
+        shutil.copy(d / "right.png", R / f"p{i}.png")
+    (L / "p1.png").write_bytes((L / "p1.png").read_bytes()[:200])  # truncated file
+    out = tmp_path / "out"
+    rc = main(["locate", str(L), str(R), "--calib", str(dirs[0] / "calib.json"), "--out", str(out)])
+    assert rc == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["format"] == "pestloc.batch/1" and len(summary["pairs"]) == 3
+    bad = summary["pairs"][1]
+    assert bad["result"] is None and "decode" in bad["error"]
+    assert summary["pairs"][0]["result"] == "p0.json" and (out / "p0.json").is_file()
+
+
+@pytest.mark.parametrize("case", ["missing", "sizes", "calib_size", "bad_calib", "depth", "segmenter", "extr"])
+def test_bad_input_one_line(tmp_path, data, capsys, case):
+    _, dirs = data
+    d = dirs[0]
+    left, right, calib = d / "left.png", d / "right.png", d / "calib.json"
+    extra = []
+    needles = ()
+    if case == "missing":
+        left, needles = tmp_path / "nope.png", ("not found",)
+    elif case == "sizes":
+        img = io.read_image(right)
+        io.write_image(tmp_path / "small.png", img[:-10])
+        right, needles = tmp_path / "small.png", ("calibration is for",)
+    elif case == "calib_size":
+        c = json.loads(calib.read_text())
+        c["image_size"] = [3072, 2048]
+        calib = tmp_path / "c.json"
+        calib.write_text(json.dumps(c))
+        needles = ("calibration is for",)
+    elif case == "bad_calib":
+        calib = tmp_path / "c.json"
+        calib.write_text("{not json")
+        needles = ("not valid JSON",)
+    elif case == "depth":
+        extra, needles = ["--depth-range-mm", "600", "400"], ("depth_range_mm",)
+    elif case == "segmenter":
+        extra, needles = ["--segmenter", "magic"], ("--segmenter",)
+    elif case == "extr":
+        e = tmp_path / "e.json"
+        e.write_text(json.dumps({"format": "pestloc.extrinsics/1", "robot_from_camera": [[1, 2], [3, 4]]}))
+        extra, needles = ["--extrinsics", str(e)], ("4x4",)
+    rc = main(["locate", str(left), str(right), "--calib", str(calib), "--out", str(tmp_path / "r.json"), *extra])
+    assert rc == 2
+    _one_line_error(capsys, *needles)
+
+
+def test_demo_runs(tmp_path, capsys):
+    rc = main(["demo", "--out", str(tmp_path / "demo"), "--scenes", "2", "--seed", "3"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "synthetic" in out and "precision" in out
+    rep = json.loads((tmp_path / "demo" / "report.json").read_text())
+    assert rep["format"] == "pestloc.evaluation/1" and rep["scenes"] == 2
+    assert any((tmp_path / "demo" / "annotated").glob("*_left_annotated.png"))

@@ -1,0 +1,153 @@
+"""End-to-end locating on generated scenes: accuracy with true masks, fire rule, vertical rig."""
+
+import numpy as np
+import pytest
+
+from pestloc.errors import CalibrationError, InputError
+from pestloc.pipeline import BLOCKING_FLAGS, Locator, LocatorConfig, Target, fire_decision
+from pestloc.rectification import StereoRig
+from pestloc.evaluation import decode_rle
+from pestloc.results import to_result_dict
+from pestloc.segmentation.base import instances_from_labels
+from pestloc.synthetic import PRESETS, default_calibration, make_scene
+from pestloc.types import Instance
+
+ROI = (800, 500, 1400, 1000)
+
+
+def _errors(scenes, locator):
+    """Located - truth per unflagged larva, with the truth masks; also image errors / body width."""
+    errs, img = [], []
+    for s in scenes:
+        det = locator.locate(s.left, s.right, instances=instances_from_labels(s.left_instances))
+        gts = {g["id"]: g for g in s.gt["larvae"]}
+        for t in det.targets:
+            x0, y0 = t.instance.offset_xy
+            h, w = t.instance.mask.shape
+            ids = s.left_instances[y0:y0 + h, x0:x0 + w][t.instance.mask]
+            g = gts[int(np.bincount(ids[ids > 0]).argmax())]
+            if g["flags"]:
+                continue
+            assert t.xyz_mm is not None, t.flags
+            errs.append(np.asarray(t.xyz_mm) - g["strike_point_mm"])
+            img.append((np.asarray(t.left_px) - g["left_px"]) / g["body_width_px"])
+    return np.array(errs), np.array(img)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    calib = default_calibration(rng=0)
+    return [make_scene(PRESETS["default"], calib=calib, roi=ROI, rng=100 + i, n_larvae=3) for i in range(8)]
+
+
+@pytest.fixture(scope="module")
+def locator(scenes):
+    return Locator(StereoRig.from_calibration(scenes[0].calib), segmenter="nir")
+
+
+def test_accuracy_with_true_masks(scenes, locator):
+    errs, img = _errors(scenes, locator)
+    assert len(errs) >= 10
+    mean = np.abs(errs).mean(axis=0)
+    # measured on these 8 scenes: about 0.09 / 0.09 / 0.33 mm (X / Y / Z)
+    assert mean[0] <= 0.15 and mean[1] <= 0.15
+    assert mean[2] <= 0.45
+    assert np.abs(img).mean(axis=0).max() <= 0.05      # strike point in the image / body width
+    assert np.abs(img).max() <= 0.30
+
+
+def test_result_dict_schema(scenes, locator):
+    s = scenes[0]
+    det = locator.locate(s.left, s.right, instances=instances_from_labels(s.left_instances))
+    d = to_result_dict(det, left_image="l.png", right_image="r.png", decode_ms=3.0)
+    assert d["format"] == "pestloc.result/1" and d["frame"] == "left_camera"
+    assert d["image_size"] == [ROI[2], ROI[3]]
+    assert set(d["timings_ms"]) == {"decode", "rectify", "segment", "strike", "match", "triangulate", "total"}
+    assert d["timings_ms"]["decode"] == 3.0
+    for t, tt in zip(d["targets"], det.targets):
+        m = decode_rle(t["mask_rle"])
+        assert m.shape == (ROI[3], ROI[2])
+        np.testing.assert_array_equal(m, tt.instance.full_mask(m.shape))
+        x, y, w, h = t["bbox_px"]
+        assert m[y:y + h, x:x + w].sum() == m.sum()
+        if t["xyz_mm"] is not None:
+            assert len(t["sigma_mm"]) == 3 and all(v > 0 for v in t["sigma_mm"])
+            assert t["disparity_px"] > 0 and t["body_width_mm"] > 0
+
+
+def test_vertical_rig_end_to_end():
+    calib = default_calibration(rng=0, vertical=True)
+    scenes = [make_scene(PRESETS["easy"], calib=calib, roi=(900, 600, 1200, 900), rng=50 + i) for i in range(3)]
+    rig = StereoRig.from_calibration(scenes[0].calib)
+    assert rig.vertical
+    errs, _ = _errors(scenes, Locator(rig, segmenter="nir"))
+    assert len(errs) >= 4
+    assert np.abs(errs).mean(axis=0).max() <= 0.3
+    assert np.linalg.norm(errs, axis=1).max() <= 1.0
+
+
+def test_empty_pair_gives_no_targets(locator):
+    left = np.full((ROI[3], ROI[2]), 180, np.uint8)
+    det = locator.locate(left, left.copy())
+    assert det.targets == [] and det.warnings == []
+
+
+def test_bad_images_are_clear_errors(locator):
+    img = np.zeros((ROI[3], ROI[2]), np.uint8)
+    with pytest.raises(CalibrationError, match="calibration is for"):
+        locator.locate(np.zeros((100, 120), np.uint8), np.zeros((100, 120), np.uint8))
+    with pytest.raises(InputError, match="8-bit"):
+        locator.locate(img.astype(np.float32), img)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="depth_range_mm"):
+        LocatorConfig(depth_range_mm=(600, 400))
+    with pytest.raises(ValueError, match="workspace_mm"):
+        LocatorConfig(workspace_mm=(10, -10, 0, 1))
+    with pytest.raises(ValueError, match="z_tolerance_mm"):
+        LocatorConfig(z_tolerance_mm=0)
+
+
+def _target(**kw):
+    base = dict(id=1, instance=Instance(np.ones((3, 3), bool), (0, 0)), xyz_mm=np.array([1.0, 2.0, 500.0]),
+                sigma_mm=np.array([0.05, 0.05, 0.2]), body_width_mm=3.0)
+    base.update(kw)
+    return Target(**base)
+
+
+def test_fire_rule():
+    cfg = LocatorConfig()
+    assert fire_decision(_target(), cfg)
+    for flag in sorted(BLOCKING_FLAGS):
+        assert not fire_decision(_target(flags=[flag]), cfg), flag
+    assert fire_decision(_target(flags=["curled"]), cfg)  # not a blocking flag
+    assert not fire_decision(_target(xyz_mm=None), cfg)
+    # lateral: 2*hypot(sx, sy) <= min(1.4, width/2)
+    assert not fire_decision(_target(sigma_mm=np.array([0.5, 0.5, 0.1])), cfg)
+    assert fire_decision(_target(body_width_mm=0.3), cfg)       # 2*hypot(0.05, 0.05) = 0.141 <= 0.15
+    assert not fire_decision(_target(body_width_mm=0.28), cfg)  # 0.141 > 0.14
+    # depth: 2*sz <= z_tolerance
+    assert not fire_decision(_target(sigma_mm=np.array([0.05, 0.05, 1.01])), cfg)
+    assert fire_decision(_target(sigma_mm=np.array([0.05, 0.05, 1.01])), LocatorConfig(z_tolerance_mm=2.1))
+
+
+def test_workspace_and_depth_flags(scenes):
+    s = scenes[0]
+    rig = StereoRig.from_calibration(s.calib)
+    tiny = Locator(rig, segmenter="nir", config=LocatorConfig(workspace_mm=(1000, 1001, 1000, 1001)))
+    det = tiny.locate(s.left, s.right, instances=instances_from_labels(s.left_instances))
+    located = [t for t in det.targets if t.xyz_mm is not None]
+    assert located and all("outside_workspace" in t.flags and not t.fire for t in located)
+
+
+def test_robot_frame(scenes):
+    s = scenes[1]
+    M = np.eye(4)
+    M[:3, 3] = [10.0, -20.0, 5.0]
+    loc = Locator(StereoRig.from_calibration(s.calib), segmenter="nir", robot_from_camera=M)
+    det = loc.locate(s.left, s.right, instances=instances_from_labels(s.left_instances))
+    t = next(t for t in det.targets if t.xyz_mm is not None)
+    np.testing.assert_allclose(t.xyz_robot_mm, t.xyz_mm + [10.0, -20.0, 5.0])
+    with pytest.raises(ValueError, match="rigid"):
+        Locator(loc.rig, segmenter="nir", robot_from_camera=np.ones((4, 4)))
