@@ -155,7 +155,7 @@ class StereoRig:
     @property
     def vertical(self) -> bool:
         """True when the rectified epipolar lines are vertical (baseline along y)."""
-        return abs(self.P2[1, 3]) > abs(self.P2[0, 3])
+        return bool(abs(self.P2[1, 3]) > abs(self.P2[0, 3]))
 
     @property
     def fx_rect(self) -> float:
