@@ -129,6 +129,8 @@ def test_reads_opencv_stereo_calib_two_files(tmp_path):
     fs.release()
     back = io.read_calibration(tmp_path / "intrinsics.yml", tmp_path / "extrinsics.yml")
     np.testing.assert_allclose(back.T, c.T)
+    np.testing.assert_allclose(io.read_calibration(tmp_path / "intrinsics.yml").T, c.T)  # sibling found
+    (tmp_path / "extrinsics.yml").unlink()
     with pytest.raises(CalibrationError, match="lacks R, T"):
         io.read_calibration(tmp_path / "intrinsics.yml")
 

@@ -115,6 +115,22 @@ def test_bad_input_one_line(tmp_path, data, capsys, case):
     _one_line_error(capsys, *needles)
 
 
+def test_batch_of_scene_folders_names_results_by_folder(tmp_path, data):
+    root, dirs = data
+    out = tmp_path / "out"
+    rc = main(["locate", str(root / "scene_*" / "left.png"), str(root / "scene_*" / "right.png"),
+               "--calib", str(dirs[0] / "calib.json"), "--out", str(out)])
+    assert rc == 0
+    pairs = json.loads((out / "summary.json").read_text())["pairs"]
+    assert [p["result"] for p in pairs] == [f"{d.name}_left.json" for d in dirs]
+    assert all(p["left_image"].endswith(f"{d.name}/left.png") for p, d in zip(pairs, dirs))
+
+
+def test_usage_error_is_not_a_traceback(capsys):
+    assert main(["locate"]) == 2
+    assert "Traceback" not in capsys.readouterr().err
+
+
 def test_demo_runs(tmp_path, capsys):
     rc = main(["demo", "--out", str(tmp_path / "demo"), "--scenes", "2", "--seed", "3"])
     assert rc == 0

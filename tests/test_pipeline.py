@@ -100,6 +100,19 @@ def test_bad_images_are_clear_errors(locator):
         locator.locate(img.astype(np.float32), img)
 
 
+def test_instances_outside_or_empty_are_handled(locator):
+    img = np.full((ROI[3], ROI[2]), 180, np.uint8)
+    inside = np.zeros((20, 60), bool)
+    inside[5:15, 5:55] = True
+    insts = [Instance(np.ones((20, 60), bool), (-10, -5)), Instance(np.zeros((5, 5), bool), (10, 10)),
+             Instance(np.ones((4, 4), bool), (ROI[2] + 5, 0)), Instance(inside, (300, 200))]
+    det = locator.locate(img, img.copy(), instances=insts)
+    assert len(det.targets) == 2
+    cut = det.targets[0]
+    assert cut.instance.offset_xy == (0, 0) and cut.instance.mask.shape == (15, 50)
+    assert "truncated" in cut.flags and not cut.fire
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="depth_range_mm"):
         LocatorConfig(depth_range_mm=(600, 400))

@@ -58,11 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     except typer.Abort:
         typer.echo("aborted", err=True)
         return 130
-    except Exception as e:  # click usage errors
-        import click
-        if isinstance(e, click.ClickException):
+    except Exception as e:  # click usage errors (typer may bundle its own click)
+        if hasattr(e, "show") and hasattr(e, "exit_code"):
             e.show()
-            return e.exit_code
+            return int(e.exit_code)
         raise
     return rc if isinstance(rc, int) else 0
 

@@ -106,14 +106,21 @@ def _read_opencv_calibration(path: Path, extrinsics: Path | None) -> StereoCalib
                 m = n.mat()
                 size = tuple(int(v) for v in (m.ravel() if m is not None else [n.at(0).real(), n.at(1).real()]))
         fs.release()
+    if extrinsics is None and ("R" not in nodes or "T" not in nodes):
+        sibling = path.with_name("extrinsics" + path.suffix)
+        if sibling.is_file() and sibling != path:
+            return _read_opencv_calibration(path, sibling)
     missing = [k for k in ("M1", "D1", "M2", "D2", "R", "T") if k not in nodes]
     if missing:
         raise CalibrationError(f"{path}: OpenCV calibration lacks {', '.join(missing)} "
                                "(pass the extrinsics file too)")
     if size is None:
         raise CalibrationError(f"{path}: OpenCV calibration has no image_size; pestloc needs it")
-    return StereoCalibration(size, Camera(nodes["M1"], nodes["D1"].ravel()),
-                             Camera(nodes["M2"], nodes["D2"].ravel()), nodes["R"], nodes["T"].ravel())
+    try:
+        return StereoCalibration(size, Camera(nodes["M1"], nodes["D1"].ravel()),
+                                 Camera(nodes["M2"], nodes["D2"].ravel()), nodes["R"], nodes["T"].ravel())
+    except ValueError as e:
+        raise CalibrationError(f"{path}: {e}") from None
 
 
 def write_calibration(path: str | os.PathLike, calib: StereoCalibration) -> None:
@@ -214,7 +221,7 @@ def list_images(spec: str | os.PathLike) -> list[Path]:
         files = [p]
     else:
         files = [Path(f) for f in _glob.glob(str(spec)) if Path(f).is_file()]
-    return sorted(files, key=lambda f: f.name)
+    return sorted(files, key=lambda f: (f.name, str(f)) if p.is_dir() else (str(f.parent), f.name))
 
 
 def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
@@ -229,6 +236,6 @@ def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
     except (KeyError, TypeError, ValueError):
         raise InputError(f"{path}: needs robot_from_camera as a 4x4 list") from None
     if M.shape != (4, 4) or not np.allclose(M[3], [0, 0, 0, 1]) or \
-            not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6):
+            not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(M[:3, :3]) <= 0:
         raise InputError(f"{path}: robot_from_camera must be a 4x4 rigid transform")
     return M

@@ -71,6 +71,7 @@ class LocatorConfig:
     row_search_px: int = 1
     drift_threshold_px: float = 0.5
     sigma_2d_px: float = 0.35               # 1-sigma of the 2D strike point (image plane)
+    depth_model_sigma: float = 0.25         # 1-sigma of the surface-depth model, in body radii
 
     def __post_init__(self) -> None:
         z0, z1 = self.depth_range_mm
@@ -147,14 +148,13 @@ class Locator:
         self.workspace_mm = config.workspace_mm or self._default_workspace()
         if robot_from_camera is not None:
             M = np.asarray(robot_from_camera, float)
-            if M.shape != (4, 4) or not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6):
+            if M.shape != (4, 4) or not np.allclose(M[3], [0, 0, 0, 1]) or \
+                    not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(M[:3, :3]) <= 0:
                 raise ValueError("`robot_from_camera` must be a 4x4 rigid transform")
             robot_from_camera = M
         self.robot_from_camera = robot_from_camera
-        t0 = time.perf_counter()
         self._maps = {side: cv2.initUndistortRectifyMap(*self._kdrp(side), rig.image_size_wh, cv2.CV_32FC1)
                       for side in ("left", "right")}
-        self.init_ms = 1e3 * (time.perf_counter() - t0)
 
     # -------------------------------------------------------------- helpers
     def _kdrp(self, side):
@@ -271,7 +271,7 @@ class Locator:
         """
         rig, cfg = self.rig, self.config
         for name, img in (("left image", left), ("right image", right)):
-            if img is None or img.ndim not in (2, 3) or img.dtype != np.uint8:
+            if img is None or img.dtype != np.uint8 or not (img.ndim == 2 or img.ndim == 3 and img.shape[2] == 3):
                 raise InputError(f"{name} must be an 8-bit grey or BGR image")
             rig.check_image(img, name)
         if left.shape != right.shape:
@@ -291,6 +291,9 @@ class Locator:
         rejected: list[Instance] = []
         row_offsets = []
         for inst in instances:
+            inst = _clip_instance(inst, H, W)
+            if inst is None:
+                continue
             tgt = Target(id=len(targets) + 1, instance=inst, score=float(inst.score))
             t = time.perf_counter()
             x0, y0 = inst.offset_xy
@@ -300,6 +303,8 @@ class Locator:
             sp = strike_point(inst.mask, config=cfg.strike, touches_border=border)
             timings["strike"] += _ms(t)
             tgt.flags.extend(sp.flags)
+            if "fragmented" in sp.flags:  # the mask is cut: the visible piece's middle is not the larva's
+                tgt.flags.append("occluded")
             if not np.all(np.isfinite(sp.point_xy)):
                 tgt.flags.append("no_strike_point")
                 targets.append(tgt)
@@ -527,11 +532,16 @@ class Locator:
             tgt.flags.append("hole")
 
     def _sigma(self, X, sigma_d_px, width_px) -> NDArray:
-        """1-sigma per axis (mm) from the disparity sigma and the 2D point's sigma."""
+        """1-sigma per axis (mm): disparity noise, the 2D point's sigma, and the depth model.
+
+        The depth model (surface = matched core + one radius) adds
+        ``depth_model_sigma`` radii in Z, measured on generated scenes.
+        """
         rig = self.rig
         fb = rig.f_rect * rig.baseline_mm
         Z = X[2]
-        sz = Z * Z / fb * sigma_d_px
+        r_mm = (width_px or 0.0) * Z / (2.0 * rig.calibration.left.fx)
+        sz = float(np.hypot(Z * Z / fb * max(sigma_d_px, 0.02), self.config.depth_model_sigma * r_mm))
         s2 = max(self.config.sigma_2d_px, 0.02 * (width_px or 0))
         sx = np.hypot(Z / rig.fx_rect * s2, abs(X[0]) / Z * sz)
         sy = np.hypot(Z / rig.fy_rect * s2, abs(X[1]) / Z * sz)
@@ -582,12 +592,15 @@ def _fit_profile(s, d, sigma, *, max_degree: int = 2):
         if not bad.any() or len(s) - bad.sum() < 3:
             break
         s, d, sigma = s[~bad], d[~bad], sigma[~bad]
-    deg = len(coef) - 1
+    deg = int(min(max_degree, len(s) - 2))
     A = np.vander((s - centre) / scale, deg + 1)
+    w = 1.0 / sigma
+    coef, *_ = np.linalg.lstsq(A * w[:, None], d * w, rcond=None)
+    resid = d - A @ coef
     W = 1.0 / sigma ** 2
     cov = np.linalg.pinv((A * W[:, None]).T @ A)
     dof = len(s) - deg - 1
-    chi2 = float(np.sum(resid[:len(s)] ** 2 * W[:len(resid)])) / dof if dof > 0 and len(resid) == len(s) else 1.0
+    chi2 = float(np.sum(resid ** 2 * W)) / dof if dof > 0 else 1.0
     cov = cov * max(chi2, 1.0)
 
     def f(x):
@@ -603,9 +616,22 @@ def fire_decision(tgt: Target, cfg: LocatorConfig) -> bool:
     if BLOCKING_FLAGS.intersection(tgt.flags):
         return False
     sx, sy, sz = tgt.sigma_mm
-    lateral_ok = 2 * np.hypot(sx, sy) <= min(cfg.spot_radius_mm,
-                                             (tgt.body_width_mm or np.inf) / 2)
+    width = np.inf if tgt.body_width_mm is None else tgt.body_width_mm
+    lateral_ok = 2 * np.hypot(sx, sy) <= min(cfg.spot_radius_mm, width / 2)
     return bool(lateral_ok and 2 * sz <= cfg.z_tolerance_mm)
+
+
+def _clip_instance(inst: Instance, H: int, W: int) -> Instance | None:
+    """The instance cut to the image (None when nothing of it is inside)."""
+    x0, y0 = inst.offset_xy
+    h, w = inst.mask.shape
+    if x0 >= 0 and y0 >= 0 and x0 + w <= W and y0 + h <= H:
+        return inst if inst.mask.any() else None
+    xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
+    if xa >= xb or ya >= yb:
+        return None
+    m = inst.mask[ya - y0:yb - y0, xa - x0:xb - x0]
+    return Instance(m, (xa, ya), inst.score, inst.label) if m.any() else None
 
 
 def _ms(t0: float) -> float:

@@ -91,13 +91,13 @@ def locate(
     if len(lefts) != len(rights):
         raise InputError(f"{len(lefts)} left images but {len(rights)} right images")
     out.mkdir(parents=True, exist_ok=True)
+    names = _result_names(lefts)
     pairs, results, failed = [], [], 0
     with progress_bar("locating", len(lefts)) as advance:
-        for a, b in zip(lefts, rights):
+        for a, b, name in zip(lefts, rights, names):
             entry = {"left_image": str(a), "right_image": str(b), "result": None, "error": None}
             try:
                 result, det, imgs = locate_pair(locator, a, b, truth=truth)
-                name = f"{a.stem}.json"
                 io.write_json(out / name, result)
                 entry["result"] = name
                 results.append(result)
@@ -105,6 +105,10 @@ def locate(
                     write_annotations(annotate, a.stem, det, *imgs)
             except PestLocError as e:
                 entry["error"] = str(e).splitlines()[0]
+                failed += 1
+            except Exception as e:  # keep going past a pair that breaks anything else
+                log.exception("pair %s failed", a)
+                entry["error"] = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
                 failed += 1
             pairs.append(entry)
             advance()
@@ -114,6 +118,12 @@ def locate(
     typer.echo(f"{len(pairs) - failed} pair(s) located, {failed} failed -> {out}", err=True)
     if failed:
         raise typer.Exit(1)
+
+
+def _result_names(lefts: list[Path]) -> list[str]:
+    """``<left image stem>.json``; ``<parent>_<stem>.json`` where stems repeat (scene_NNN/left.png)."""
+    stems = [p.stem for p in lefts]
+    return [f"{p.parent.name}_{p.stem}.json" if stems.count(p.stem) > 1 else f"{p.stem}.json" for p in lefts]
 
 
 def write_csv(path: Path, results: list[dict]) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from numpy.typing import NDArray
 
+from ..errors import InputError
 from ..types import Instance
 from .base import instances_from_labels
 
@@ -18,12 +19,9 @@ class TruthSegmenter:
     def __init__(self, instance_map: NDArray | None = None) -> None:
         self.instance_map = instance_map
 
-    def with_map(self, instance_map: NDArray) -> "TruthSegmenter":
-        return TruthSegmenter(instance_map)
-
     def segment(self, image: NDArray) -> list[Instance]:
         if self.instance_map is None:
-            raise ValueError("the truth segmenter needs the scene's instance map (left_instances.png)")
+            raise InputError("the truth segmenter needs the scene's instance map (left_instances.png)")
         if self.instance_map.shape != image.shape[:2]:
-            raise ValueError(f"instance map is {self.instance_map.shape}, image is {image.shape[:2]}")
+            raise InputError(f"instance map is {self.instance_map.shape}, image is {image.shape[:2]}")
         return instances_from_labels(self.instance_map)
