@@ -1,29 +1,51 @@
 """Classical NIR segmenters: larvae are darker than the leaves at 850 nm.
 
-`NirSegmenter` (the default) finds dark, elongated, larva-sized regions
-against the local leaf brightness:
+`NirSegmenter` (the default) finds dark, elongated, textured, larva-sized
+regions against the local leaf brightness, in two passes:
 
-1. Gaussian smoothing (sigma ~1 px), the spray-robot paper's first step.
-2. Local background by a grey closing with a square larger than the widest
-   larva (a black-hat transform): thin dark bodies stand out, wide dark
-   areas (soil, big shadows) do not.
-3. A threshold chosen per image: Otsu's threshold of the black-hat values
-   over the leaf, floored at ``min_contrast`` grey levels and at a few
-   times the image's noise, so a frame without larvae stays empty.
-4. Morphological opening/closing, connected components, and shape filters
-   in physical units (area in mm², width in mm, elongation) using the
-   focal length and the working depth range.
-5. Optionally a stereo depth check (`pestloc.pipeline` does it, since it
-   needs the right image): what is seen through a leaf hole lies at the
-   soil's depth, below the leaf around it.
+1. Candidates at reduced resolution (``detect_scale``, 0.5 by default, so
+   a full 3072x2048 frame is searched at 1536x1024): Gaussian smoothing,
+   a local leaf background by a grey closing with a square wider than the
+   widest body, and the *relative darkness* ``(background - image) /
+   background`` (robust to vignetting and to leaves in shadow). Pixels
+   whose background is darker than ``min_background`` times the bright leaf
+   level (soil) are never candidates; pixels darker than ``max_darkness``
+   (soil through holes) are cut out, so larvae next to soil separate.
+   The threshold is chosen per image: Otsu's threshold of the relative
+   darkness, floored at ``min_darkness``, with hysteresis.
+2. Each candidate is refined at full resolution inside its box: the mask is
+   the connected region darker than ``refine_fractions[0]`` of the
+   candidate's own darkness level (a half-maximum rule, adapted per
+   candidate), closed and hole-filled, then opened with a disc of
+   ``open_fraction`` of the body width, which cuts thin attached bands
+   (leaf-edge shadows, veins) and narrow necks between larvae touching end
+   to side; each big piece is a candidate of its own. Shape filters in
+   physical units (area in mm², width in mm, length in mm, elongation) use
+   the focal length and the depth range; appearance filters reject what
+   the generator's distractors imitate:
+
+   - soil or a lower leaf seen through larva-shaped holes: too dark
+     (``max_median_darkness``), flat (``min_darkness_std``, unless the rim
+     is darker than the centre like a lit cylinder, ``min_shading``);
+   - cast shadows: too light (``min_level``) and soft-edged
+     (``min_edge_sharpness``);
+   - dark veins: no banded texture (``min_texture``);
+   - frass and shadow-edge bands: irregular width (``max_width_cv``), too
+     small or not elongated;
+   - holes showing a lower leaf, slivers between overlapping leaves: no
+     body cue (neither a rim darker than the centre, ``cue_min_shading``,
+     nor clear banded texture, ``cue_min_texture``).
+
+The pipeline additionally drops candidates that stereo puts behind the
+leaf around them (leaf holes); this module only sees the left image.
 
 `OtsuSegmenter` is the plain baseline: global Otsu, connected components,
-an area filter.
+an area filter. See docs/segmentation.md for the measured numbers.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import cv2
 import numpy as np
@@ -33,95 +55,304 @@ from ..types import Instance
 from .base import ScaleHint, instances_from_labels, to_grey
 
 
+def check_image(image, name: str = "image") -> NDArray[np.uint8]:
+    """Validate an ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8 image; return it grey."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"`{name}` must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"`{name}` must be uint8, got {image.dtype}")
+    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+        raise ValueError(f"`{name}` must have shape (H, W) or (H, W, 3), got {image.shape}")
+    if image.shape[0] < 8 or image.shape[1] < 8:
+        raise ValueError(f"`{name}` must be at least 8x8 pixels, got {image.shape}")
+    return to_grey(image)
+
+
 @dataclass(frozen=True)
 class NirConfig:
-    blur_sigma_px: float = 1.0
-    background_kernel_mm: float = 7.0      # > widest body (4.5 mm) so bodies stand out
-    min_contrast: float = 12.0             # grey levels below the local background
-    noise_factor: float = 4.0              # threshold >= noise_factor * robust noise sigma
-    hysteresis_ratio: float = 0.5          # grow seeds down to this share of the threshold
-    width_mm: tuple[float, float] = (1.0, 5.5)
+    """Tunables of `NirSegmenter` (units in the names; darkness is relative, 0..1).
+
+    Tuned on generator scenes (seeds 0-39, ``default``); see docs/segmentation.md.
+    """
+
+    blur_sigma_px: float = 1.0            # Gaussian smoothing at full resolution
+    detect_scale: float = 0.5             # candidate search at this image scale (0 < s <= 1)
+    background_kernel_mm: float = 7.0     # closing square, > widest body (4.5 mm) at the near depth
+    background_floor_dn: float = 20.0     # background never below this in the darkness ratio
+    min_background: float = 0.25          # share of the bright leaf level (p90) below which = soil
+    min_darkness: float = 0.2             # floor of the per-image Otsu threshold
+    max_darkness: float = 0.85            # darker than this = soil through a hole: cut out
+    hysteresis_ratio: float = 0.7         # weak pixels down to this share of the threshold
+    prefilter_darkness: float = 0.4       # mean darkness of a low-res candidate
+    refine_fractions: tuple[float, ...] = (0.5,)  # full-res mask: darker than this share of
+                                          # the level; the next ones are tried when nothing passes
+    open_fractions: tuple[float, ...] = (0.6,)  # opening disc / body width: cuts thin bands and necks
+                                          # (0: off); the next ones are tried when nothing passes
+    min_part_fraction: float = 0.15       # a piece after the opening must keep this share of the area
+    width_mm: tuple[float, float] = (1.0, 7.0)     # mask width (a cast shadow sliver widens it)
     length_mm: tuple[float, float] = (8.0, 45.0)
-    area_mm2: tuple[float, float] = (12.0, 200.0)
-    min_elongation: float = 2.2            # length / width of the component
-    max_leaf_darkness: float = 0.0         # unused hook for future rules
+    area_mm2: tuple[float, float] = (10.0, 200.0)
+    min_elongation: float = 3.3           # length / width (area / width²); holes, frass are rounder
+    min_level: float = 0.5                # 75th percentile darkness of the candidate
+    max_median_darkness: float = 0.7      # median darkness of the mask (soil is darker)
+    min_darkness_std: float = 0.06        # darkness spread inside the body (soil, holes are flat)
+    min_shading: float = -0.08            # rim minus centre darkness: a lit cylinder's rim is dark,
+    min_darkness_std_shaded: float = 0.04  # so a flatter body passes with such shading
+    min_texture: float = 0.035            # high-pass std / background inside the body (bands)
+    cue_min_shading: float = -0.1         # a body cue is required: a rim as dark as a lit cylinder's,
+    cue_min_texture: float = 0.06         # or clear banded texture (holes showing a lower leaf have neither)
+    max_width_cv: float = 0.3             # width variation along the ridge of the mask
+    min_edge_sharpness: float = 0.19      # boundary gradient / contrast (shadows are soft)
     scale: ScaleHint = field(default_factory=ScaleHint)
 
-
-def _px(mm: float, z_mm: float, f: float) -> float:
-    return mm * f / z_mm
+    def __post_init__(self) -> None:
+        if not 0 < self.detect_scale <= 1:
+            raise ValueError(f"`detect_scale` must be in (0, 1], got {self.detect_scale}")
+        if not self.blur_sigma_px > 0:
+            raise ValueError(f"`blur_sigma_px` must be > 0, got {self.blur_sigma_px}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "open_fractions":
+                if not v or not all(0 <= a < 2 for a in v):
+                    raise ValueError(f"`open_fractions` must be values in [0, 2), got {v}")
+            elif f.name == "refine_fractions":
+                if not v or not all(0 < a < b < 1 for a, b in zip(v, v[1:] + (0.999,))):
+                    raise ValueError(f"`refine_fractions` must be increasing values in (0, 1), got {v}")
+            elif isinstance(v, tuple) and not (0 < v[0] < v[1]):
+                raise ValueError(f"`{f.name}` must be (low, high) with 0 < low < high, got {v}")
+        if not 0 < self.min_darkness < self.max_darkness <= 1:
+            raise ValueError("need 0 < `min_darkness` < `max_darkness` <= 1, "
+                             f"got {self.min_darkness}, {self.max_darkness}")
 
 
 class NirSegmenter:
-    """Dark elongated regions against the local leaf brightness (see module doc)."""
+    """Dark, elongated, textured regions against the local leaf brightness (see module doc).
 
-    def __init__(self, config: NirConfig | None = None, *, scale: ScaleHint | None = None) -> None:
+    Parameters
+    ----------
+    config : NirConfig, optional
+    scale : ScaleHint, optional
+        Focal length (px) and depth range (mm); replaces ``config.scale``.
+    keep_all : bool
+        Return every refined candidate, not only accepted ones (diagnostics);
+        `last_features` lists their features, ``"ok"`` tells acceptance.
+
+    Examples
+    --------
+    >>> img = np.full((200, 300), 150, np.uint8)
+    >>> NirSegmenter().segment(img)
+    []
+    """
+
+    def __init__(self, config: NirConfig | None = None, *, scale: ScaleHint | None = None,
+                 keep_all: bool = False) -> None:
         cfg = config or NirConfig()
         if scale is not None:
-            from dataclasses import replace
             cfg = replace(cfg, scale=scale)
         self.config = cfg
+        self.keep_all = keep_all
+        self.last_features: list[dict] = []
 
+    # ------------------------------------------------------------ public
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
+        """Larva instances of one ``(H, W)`` grey (or BGR) uint8 image, as mask crops."""
+        grey = check_image(image)
         cfg = self.config
-        grey = to_grey(image)
+        H, W = grey.shape
         f = cfg.scale.focal_px
         z0, z1 = cfg.scale.depth_range_mm
-        smooth = cv2.GaussianBlur(grey, (0, 0), cfg.blur_sigma_px)
-        k = int(round(_px(cfg.background_kernel_mm, z0, f))) | 1
-        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
-        background = cv2.morphologyEx(smooth, cv2.MORPH_CLOSE, kernel)
-        blackhat = cv2.subtract(background, smooth)
-        thr = self._threshold(blackhat, smooth)
-        strong = (blackhat >= thr).astype(np.uint8)
-        weak = (blackhat >= thr * cfg.hysteresis_ratio).astype(np.uint8)
-        weak = cv2.morphologyEx(weak, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(weak, connectivity=8)
+        ds = cfg.detect_scale
+        small = grey if ds == 1 else cv2.resize(grey, (max(int(round(W * ds)), 1), max(int(round(H * ds)), 1)),
+                                                interpolation=cv2.INTER_AREA)
+        sm = cv2.GaussianBlur(small, (0, 0), max(cfg.blur_sigma_px * ds, 0.5))
+        k = int(round(cfg.background_kernel_mm * f / z0 * ds)) | 1
+        bg = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
+        leaf = float(np.percentile(sm[::4, ::4], 90))
+        floor = max(cfg.background_floor_dn, cfg.min_background * leaf)
+        # relative darkness in 1/255 steps, uint8, with OpenCV's saturating arithmetic
+        d8 = cv2.divide(cv2.subtract(bg, sm), cv2.max(bg, int(np.ceil(floor))), scale=255)
+        d8[bg < floor] = 0
+        thr = self._threshold(d8)
+        weak = ((d8 >= int(np.ceil(thr * cfg.hysteresis_ratio * 255)))
+                & (d8 <= int(cfg.max_darkness * 255))).astype(np.uint8)
+        strong = (d8 >= int(np.ceil(thr * 255))) & (weak > 0)
+        n, lab, st, _ = cv2.connectedComponentsWithStats(weak, connectivity=8)
+        self.last_features = []
         if n <= 1:
             return []
-        has_seed = np.bincount(labels[strong > 0].ravel(), minlength=n) > 0
-        keep = []
-        amin = cfg.area_mm2[0] * (f / z1) ** 2
-        amax = cfg.area_mm2[1] * (f / z0) ** 2
+        seeded = np.bincount(lab[strong], minlength=n) > 0
+        big = (st[:, cv2.CC_STAT_AREA] >= 0.5 * cfg.area_mm2[0] * (f / z1 * ds) ** 2) & seeded
+        big[0] = False
+        sel = big[lab]
+        mean_dark = np.bincount(lab[sel], weights=d8[sel], minlength=n) / np.maximum(st[:, 4], 1) / 255.0
+        amin, amax = cfg.area_mm2[0] * (f / z1) ** 2, cfg.area_mm2[1] * (f / z0) ** 2
+        lmin = cfg.length_mm[0] * f / z1
+        out = []
         for i in range(1, n):
-            a = stats[i, cv2.CC_STAT_AREA]
-            if not has_seed[i] or a < amin or a > amax:
+            a = st[i, cv2.CC_STAT_AREA] / ds ** 2
+            if not seeded[i] or not 0.5 * amin <= a <= 2.0 * amax or mean_dark[i] < cfg.prefilter_darkness:
                 continue
-            if self._shape_ok(labels, stats, i, f, z0, z1):
-                keep.append(i)
-        return [_with_score(inst, blackhat, thr) for inst in instances_from_labels(labels, keep=set(keep))]
+            if max(st[i, 2], st[i, 3]) / ds < 0.6 * lmin:
+                continue
+            for inst, feat in self._refine(grey, bg, lab, st, i, thr, floor):
+                out.append(inst)
+                self.last_features.append(feat)
+        return out
 
-    def _threshold(self, blackhat: NDArray, smooth: NDArray) -> float:
+    # ----------------------------------------------------------- helpers
+    def _threshold(self, d8: NDArray[np.uint8]) -> float:
+        """Otsu's threshold of the relative darkness (over the non-flat pixels), floored."""
         cfg = self.config
-        # robust noise: MAD of the Laplacian-like residual of the smoothed image
-        diff = smooth[1:, 1:].astype(np.int16) - smooth[:-1, :-1].astype(np.int16)
-        sub = diff[::4, ::4]
-        noise = 1.4826 * float(np.median(np.abs(sub - np.median(sub)))) / np.sqrt(2)
-        sample = blackhat[::4, ::4]
-        otsu, _ = cv2.threshold(sample, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-        return float(max(otsu, cfg.min_contrast, cfg.noise_factor * noise))
+        sample = d8[::2, ::2]
+        sample = sample[sample > 10]
+        if sample.size < 16:
+            return 1.0
+        otsu = cv2.threshold(sample.reshape(1, -1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)[0] / 255.0
+        return float(max(otsu, cfg.min_darkness))
 
-    def _shape_ok(self, labels, stats, i, f, z0, z1) -> bool:
+    def _refine(self, grey, bg, lab, st, i, thr, floor):
+        """Accepted full-resolution (instance, features) of low-res component `i`.
+
+        The mask is the region darker than ``refine_fractions[0]`` of the
+        candidate's level; when no piece of it passes the filters, the next,
+        higher fractions are tried (lighter attached shadows and touching
+        neighbours then come apart).
+        """
         cfg = self.config
-        x, y, w, h = stats[i, :4]
-        crop = (labels[y:y + h, x:x + w] == i).astype(np.uint8)
-        dist = cv2.distanceTransform(np.pad(crop, 1), cv2.DIST_L2, 5)
-        width_px = 2.0 * float(np.percentile(dist[dist > 0], 95))
-        area = float(stats[i, cv2.CC_STAT_AREA])
-        length_px = area / max(width_px, 1.0)
-        wmin, wmax = _px(cfg.width_mm[0], z1, f), _px(cfg.width_mm[1], z0, f)
-        lmin, lmax = _px(cfg.length_mm[0], z1, f), _px(cfg.length_mm[1], z0, f)
-        if not (wmin <= width_px <= wmax and lmin <= length_px <= lmax):
+        H, W = grey.shape
+        ds = cfg.detect_scale
+        pad = int(np.ceil(cfg.width_mm[1] * cfg.scale.focal_px / cfg.scale.depth_range_mm[0] * 0.5)) + 4
+        x, y, w, h = st[i, :4]
+        X0, Y0 = max(int(x / ds) - pad, 0), max(int(y / ds) - pad, 0)
+        X1, Y1 = min(int((x + w) / ds) + pad, W), min(int((y + h) / ds) + pad, H)
+        s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), cfg.blur_sigma_px).astype(np.float32)
+        lx0, ly0 = int(X0 * ds), int(Y0 * ds)
+        lx1, ly1 = min(int(np.ceil(X1 * ds)) + 1, bg.shape[1]), min(int(np.ceil(Y1 * ds)) + 1, bg.shape[0])
+        # full-res pixel u sits at low-res (u + 0.5) * ds - 0.5
+        M = np.array([[ds, 0, (X0 + 0.5) * ds - 0.5 - lx0], [0, ds, (Y0 + 0.5) * ds - 0.5 - ly0]], np.float32)
+        size = (X1 - X0, Y1 - Y0)
+        bgu = cv2.warpAffine(bg[ly0:ly1, lx0:lx1].astype(np.float32), M, size,
+                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        seed = cv2.warpAffine((lab[ly0:ly1, lx0:lx1] == i).astype(np.uint8), M, size,
+                              flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+        if not seed.any():
+            return []
+        d = (bgu - s) / np.maximum(bgu, floor)
+        d[bgu < floor] = 0
+        level = float(np.percentile(d[seed], 75))
+        first: list = []
+        for frac in cfg.refine_fractions:
+            t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio)
+            n2, lab2 = cv2.connectedComponents(((d >= t) & (d <= cfg.max_darkness)).astype(np.uint8),
+                                               connectivity=8)
+            if n2 <= 1:
+                break
+            on_seed = np.bincount(lab2[seed], minlength=n2)
+            size_px = np.bincount(lab2.ravel(), minlength=n2)
+            on_seed[0] = 0
+            for open_fraction in cfg.open_fractions:
+                found = []
+                for j in np.flatnonzero(on_seed >= np.maximum(0.5 * size_px, 1) if frac != cfg.refine_fractions[0]
+                                        else on_seed == on_seed.max()):
+                    mask = cv2.morphologyEx((lab2 == j).astype(np.uint8), cv2.MORPH_CLOSE,
+                                            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
+                    ff = np.pad(mask, 1)
+                    cv2.floodFill(ff, None, (0, 0), 2)
+                    mask = ff[1:-1, 1:-1] != 2                      # holes (specular stripes) filled
+                    for part in self._split(mask, open_fraction):
+                        feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok)
+                        feat["ok"] = self._accept(feat)
+                        ys, xs = np.nonzero(part)
+                        yy0, yy1, xx0, xx1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+                        score = float(np.clip((feat["level"] - 0.3) / 0.4, 0.0, 1.0))
+                        inst = Instance(part[yy0:yy1, xx0:xx1].copy(), (X0 + int(xx0), Y0 + int(yy0)), score)
+                        found.append((inst, feat))
+                if not first:
+                    first = found
+                if any(f["ok"] for _, f in found):
+                    return found if self.keep_all else [r for r in found if r[1]["ok"]]
+        return first if self.keep_all else []
+
+    def _split(self, mask: NDArray[np.bool_], open_fraction: float) -> list[NDArray[np.bool_]]:
+        """Open the mask with a disc of `open_fraction` of the body width; one part per big piece.
+
+        Bands thinner than the body (leaf-edge shadows, veins touching the
+        larva) and narrow necks (larvae touching end to side) are cut; a
+        capsule-shaped body wider than the disc survives the opening intact.
+        """
+        cfg = self.config
+        m8 = mask.astype(np.uint8)
+        dist = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+        ridge = (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8))) & (dist > 1.0)
+        if open_fraction <= 0 or not ridge.any():
+            return [mask]
+        body_px = 2.0 * float(np.median(dist[ridge]))
+        k = int(round(open_fraction * body_px)) | 1
+        if k < 3:
+            return [mask]
+        opened = cv2.morphologyEx(m8, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        n, lab, st, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
+        area = float(m8.sum())
+        parts = [lab == j for j in range(1, n) if st[j, cv2.CC_STAT_AREA] >= cfg.min_part_fraction * area]
+        return parts or [mask]
+
+    def _shape_ok(self, ft: dict) -> bool:
+        """Shape filters in physical units over the whole depth range, and the darkness level."""
+        cfg = self.config
+        f = cfg.scale.focal_px
+        z0, z1 = cfg.scale.depth_range_mm
+        amin, amax = cfg.area_mm2[0] * (f / z1) ** 2, cfg.area_mm2[1] * (f / z0) ** 2
+        wmin, wmax = cfg.width_mm[0] * f / z1, cfg.width_mm[1] * f / z0
+        lmin, lmax = cfg.length_mm[0] * f / z1, cfg.length_mm[1] * f / z0
+        return bool(amin <= ft["area_px"] <= amax and wmin <= ft["width_px"] <= wmax
+                    and lmin <= ft["length_px"] <= lmax and ft["elongation"] >= cfg.min_elongation
+                    and ft["level"] >= cfg.min_level)
+
+    def _accept(self, ft: dict) -> bool:
+        """Shape filters, then the appearance filters (module doc)."""
+        cfg = self.config
+        if ft.get("shape_only") or not self._shape_ok(ft):
             return False
-        return length_px / max(width_px, 1.0) >= cfg.min_elongation
+        return bool(ft["median_darkness"] <= cfg.max_median_darkness
+                    and (ft["darkness_std"] >= cfg.min_darkness_std
+                         or (ft["shading"] >= cfg.min_shading and ft["darkness_std"] >= cfg.min_darkness_std_shaded))
+                    and ft["texture"] >= cfg.min_texture
+                    and (ft["shading"] >= cfg.cue_min_shading or ft["texture"] >= cfg.cue_min_texture)
+                    and ft["width_cv"] <= cfg.max_width_cv and ft["edge_sharpness"] >= cfg.min_edge_sharpness)
 
 
-def _with_score(inst: Instance, blackhat: NDArray, thr: float) -> Instance:
-    x0, y0 = inst.offset_xy
-    h, w = inst.mask.shape
-    contrast = float(np.median(blackhat[y0:y0 + h, x0:x0 + w][inst.mask]))
-    score = float(np.clip(contrast / (2.0 * thr), 0.0, 1.0))
-    return Instance(inst.mask, inst.offset_xy, score, inst.label)
+def _features(mask: NDArray[np.bool_], d: NDArray, s: NDArray, bgu: NDArray, level: float,
+              shape_ok=None) -> dict:
+    """Shape and appearance features of one full-resolution candidate mask (pixels).
+
+    ``shape_ok(features) -> bool``, when given, is called on the shape
+    features first; appearance features are skipped (``shape_only``) if it fails.
+    """
+    m8 = mask.astype(np.uint8)
+    area = float(m8.sum())
+    dist = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    width = 4.0 * float(dist[mask].mean())           # a long band of width w has mean distance w / 4
+    shape = dict(area_px=area, width_px=width, length_px=area / max(width, 1.0),
+                 elongation=area / max(width, 1.0) ** 2, level=level)
+    if shape_ok is not None and not shape_ok(shape):
+        return dict(shape, shape_only=True)
+    ridge = (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8))) & (dist > 1.0)
+    wv = 2.0 * dist[ridge]
+    core = dist > 2.0
+    inner = d[core] if core.sum() > 10 else d[mask]
+    bgl = max(float(np.median(bgu[mask])), 1.0)
+    hp = s - cv2.GaussianBlur(s, (0, 0), 3.0)
+    texture = float(np.std(hp[core]) / bgl) if core.sum() > 10 else 0.0
+    gm = np.hypot(cv2.Sobel(s, cv2.CV_32F, 1, 0), cv2.Sobel(s, cv2.CV_32F, 0, 1)) / 8.0
+    edge = (m8 - cv2.erode(m8, np.ones((3, 3), np.uint8))) > 0
+    sharp = float(np.median(gm[edge]) / max(bgl * float(np.median(inner)), 1.0))
+    wcv = float(np.std(wv) / max(np.mean(wv), 1e-6)) if wv.size > 3 else 1.0
+    half = float(np.median(dist[ridge])) if ridge.any() else 1.0
+    rim = mask & (dist <= max(1.5, 0.35 * half))
+    centre = dist >= max(1.5, 0.6 * half)
+    shading = float(d[rim].mean() - d[centre].mean()) if rim.any() and centre.any() else 0.0
+    return dict(shape, median_darkness=float(np.median(d[mask])), darkness_std=float(np.std(inner)),
+                texture=texture, edge_sharpness=sharp, width_cv=wcv, shading=shading)
 
 
 @dataclass(frozen=True)
@@ -138,7 +369,7 @@ class OtsuSegmenter:
 
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
         cfg = self.config
-        grey = cv2.GaussianBlur(to_grey(image), (0, 0), cfg.blur_sigma_px)
+        grey = cv2.GaussianBlur(check_image(image), (0, 0), cfg.blur_sigma_px)
         _, dark = cv2.threshold(grey, 0, 1, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
         keep = {i for i in range(1, n) if cfg.area_px[0] <= stats[i, cv2.CC_STAT_AREA] <= cfg.area_px[1]}

@@ -1,0 +1,149 @@
+"""Classical segmenters (otsu, nir, hsv) on generator scenes: detection, FP per distractor kind, speed.
+
+Run: ``.venv/bin/python benchmarks/bench_segmentation.py [--seeds 1000 1060] [--empty 60]
+[--cache /tmp/segcache] [--stereo]``.
+
+Scenes are ROI renders at full pixel scale (``--roi``, default the central
+1536x1024 of the 3072x2048 sensor) and are cached as ``.npz`` under
+``--cache``; the first run renders them (about 3-5 s each, twice that with
+``--stereo``). Prints, per segmenter and difficulty: F1 / precision /
+recall (mask IoU >= 0.5, `pestloc.evaluation.evaluate`), mean mask IoU of
+matched unflagged larvae, overlapping larvae found, FPs per distractor kind,
+FPs on ``--empty`` empty frames, and the segmenter's time on one full
+3072x2048 frame (median of 5, ``--threads`` OpenCV threads).
+``--stereo`` also runs the full `pestloc.pipeline.Locator` (hole check on
+and off) on the default scenes. Tuning used seeds 0-39; report on 1000+.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _load_or_make(cache: Path, tag: str, cfg, seed: int, roi, *, n_larvae=None, right=False):
+    from pestloc.synthetic import default_calibration, make_scene
+    fn = cache / tag / f"{seed}.npz"
+    if fn.exists():
+        d = np.load(fn)
+        if not right or "right" in d:
+            return dict(left=d["left"], right=d["right"] if "right" in d else None, inst=d["inst"],
+                        gt=json.loads(str(d["gt"])))
+    sc = make_scene(cfg, calib=default_calibration(rng=0), roi=roi, rng=seed, n_larvae=n_larvae, right=right)
+    fn.parent.mkdir(parents=True, exist_ok=True)
+    arrays = dict(left=sc.left, inst=sc.left_instances, gt=json.dumps(sc.gt))
+    if right:
+        arrays["right"] = sc.right
+    tmp = fn.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, fn)
+    return dict(left=sc.left, right=sc.right, inst=sc.left_instances, gt=sc.gt)
+
+
+def _result(instances, shape_hw) -> dict:
+    from pestloc.results import instance_to_rle
+    H, W = shape_hw
+    return {"format": "pestloc.result/1", "image_size": [W, H],
+            "targets": [{"id": i + 1, "bbox_px": list(t.bbox_xywh), "mask_rle": instance_to_rle(t, (H, W)),
+                         "score": float(t.score)} for i, t in enumerate(instances)]}
+
+
+def _evaluate(scenes, results) -> dict:
+    from pestloc.evaluation import EvaluationConfig, SceneTruth, evaluate
+    truths = [SceneTruth(f"s{i}", s["gt"], s["inst"]) for i, s in enumerate(scenes)]
+    rep = evaluate(truths, results, config=EvaluationConfig(compute_ap=False))
+    ious = [t["iou"] for t in rep["per_target"] if t["match"] == "tp" and not t["flags"]]
+    ovl = [t for t in rep["per_target"] if t["gt_id"] is not None and "overlapping" in t["flags"]]
+    return dict(det=rep["detection"], fp_kinds=rep["fp_on_distractors"],
+                miou=float(np.mean(ious)) if ious else float("nan"),
+                ovl=(sum(t["match"] == "tp" for t in ovl), len(ovl)))
+
+
+def _time_full_frame(seg, frame, reps=5) -> float:
+    seg.segment(frame)
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        seg.segment(frame)
+        ts.append(1e3 * (time.perf_counter() - t))
+    return float(np.median(ts))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs=2, default=(1000, 1060), help="first and last+1 seed")
+    ap.add_argument("--empty", type=int, default=60, help="empty default frames (seeds 2000+)")
+    ap.add_argument("--colour", type=int, default=30, help="colour scenes for hsv (seeds 3000+)")
+    ap.add_argument("--roi", type=int, nargs=4, default=(768, 512, 1536, 1024))
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache"))
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--stereo", action="store_true", help="also run the pipeline with/without hole check")
+    args = ap.parse_args()
+    import numba
+    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+    cv2.setNumThreads(args.threads)
+    from pestloc.segmentation.base import ScaleHint
+    from pestloc.segmentation.hsv import HsvSegmenter
+    from pestloc.segmentation.nir import NirSegmenter, OtsuSegmenter
+    from pestloc.synthetic import PRESETS, default_calibration, make_scene
+
+    cal = default_calibration(rng=0)
+    segs = {"otsu": OtsuSegmenter(), "nir": NirSegmenter(scale=ScaleHint(cal.left.fx, (400.0, 600.0)))}
+    roi = tuple(args.roi)
+    seeds = range(*args.seeds)
+    tag = lambda name: f"{'test' if seeds.start >= 1000 else 'tune'}_{name}"  # noqa: E731
+    print(f"ROI {roi}, seeds {seeds.start}-{seeds.stop - 1}, cache {args.cache}")
+    sets = {name: [_load_or_make(args.cache, tag(name), PRESETS[name], s, roi, right=args.stereo and name == "default")
+                   for s in seeds] for name in ("default", "hard")}
+    empty = [_load_or_make(args.cache, "empty", PRESETS["default"], s, roi, n_larvae=0)
+             for s in range(2000, 2000 + args.empty)]
+    colour = [_load_or_make(args.cache, "color", replace(PRESETS["default"], color=True), s, roi)
+              for s in range(3000, 3000 + args.colour)]
+    full = make_scene(PRESETS["default"], calib=cal, rng=5000, n_larvae=5, right=False).left
+    full_bgr = cv2.cvtColor(full, cv2.COLOR_GRAY2BGR)
+
+    hdr = (f"{'segmenter':<9} {'set':<8} {'n':>3} {'F1':>6} {'prec':>6} {'rec':>6} {'mIoU':>5} {'ovl':>6}  "
+           f"{'FP by distractor kind (a FP may touch several)':<48}")
+    print(hdr)
+    rows = [(n, s, d) for n, s in segs.items() for d in ("default", "hard")] + [("hsv", HsvSegmenter(), "colour")]
+    for name, seg, dname in rows:
+        scenes = colour if dname == "colour" else sets[dname]
+        res = [_result(seg.segment(s["left"]), s["inst"].shape) for s in scenes]
+        r = _evaluate(scenes, res)
+        det = r["det"]
+        kinds = ", ".join(f"{k} {v}" for k, v in r["fp_kinds"].items())
+        print(f"{name:<9} {dname:<8} {len(scenes):>3} {det['f1'] or 0:>6.3f} {det['precision'] or 0:>6.3f} "
+              f"{det['recall'] or 0:>6.3f} {r['miou']:>5.2f} {r['ovl'][0]:>3}/{r['ovl'][1]:<2}  "
+              f"fp {det['fp']}: {kinds}")
+    for name, seg in segs.items():
+        fps = sum(len(seg.segment(s["left"])) for s in empty)
+        print(f"{name:<9} empty    {len(empty):>3} FPs {fps} ({fps / max(len(empty), 1):.2f} per frame)")
+    for name, seg in list(segs.items()) + [("hsv", HsvSegmenter())]:
+        img = full_bgr if name == "hsv" else full
+        print(f"{name:<9} full 3072x2048 frame: {_time_full_frame(seg, img):.1f} ms "
+              f"(median of 5, {args.threads} OpenCV threads)")
+    if args.stereo:
+        from pestloc.pipeline import Locator, LocatorConfig
+        from pestloc.rectification import StereoRig
+        from pestloc.results import to_result_dict
+        from pestloc.synthetic import roi_calibration
+        rig = StereoRig.from_calibration(roi_calibration(cal, roi))
+        scenes = sets["default"]
+        for hole in (False, True):
+            loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), hole_check=hole))
+            res = [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes]
+            r = _evaluate(scenes, res)
+            det = r["det"]
+            print(f"pipeline nir, hole check {'on ' if hole else 'off'}: F1 {det['f1'] or 0:.3f} "
+                  f"prec {det['precision'] or 0:.3f} rec {det['recall'] or 0:.3f} fp {det['fp']} {r['fp_kinds']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,159 @@
+"""Classical segmenters (nir, otsu, hsv) on small fixed sets of generator scenes.
+
+Thresholds are measured values with a margin (see docs/segmentation.md);
+the scenes are small ROI renders so the module stays well under 90 s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pestloc.segmentation import get
+from pestloc.segmentation.base import ScaleHint
+from pestloc.segmentation.hsv import HsvConfig, HsvSegmenter
+from pestloc.segmentation.nir import NirConfig, NirSegmenter, OtsuSegmenter
+from pestloc.synthetic import PRESETS, default_calibration, make_scene
+
+ROI = (1152, 768, 768, 512)          # x, y, w, h of the 3072x2048 sensor, full pixel scale
+BIG_ROI = (768, 512, 1536, 1024)
+CAL = default_calibration(rng=0)
+SCALE = ScaleHint(CAL.left.fx, (400.0, 600.0))
+NIR_DEFAULT_F1 = 0.55  # measured 0.64 on `default_set` (0.72 on 60 larger scenes, see docs)
+
+
+def _scenes(cfg, seeds, n_larvae):
+    return [make_scene(cfg, calib=CAL, roi=ROI, rng=s, n_larvae=n_larvae, right=False) for s in seeds]
+
+
+def _f1(scenes, seg) -> tuple[float, int]:
+    """Detection F1 (mask IoU >= 0.5, one to one, greedy) and the FP count."""
+    tp = fp = fn = 0
+    for sc in scenes:
+        insts = seg.segment(sc.left)
+        ids = [lv["id"] for lv in sc.gt["larvae"]]
+        area = np.bincount(sc.left_instances.ravel(), minlength=max(ids + [0]) + 1)
+        iou = np.zeros((len(insts), len(ids)))
+        for i, inst in enumerate(insts):
+            x0, y0 = inst.offset_xy
+            h, w = inst.mask.shape
+            v = sc.left_instances[y0:y0 + h, x0:x0 + w][inst.mask]
+            if ids:
+                inter = np.bincount(v, minlength=area.size)[ids]
+                iou[i] = inter / (inst.mask.sum() + area[ids] - inter)
+        used_r, used_c = set(), set()
+        for r, c in sorted(zip(*np.nonzero(iou >= 0.5)), key=lambda rc: -iou[rc]):
+            if r not in used_r and c not in used_c:
+                used_r.add(r)
+                used_c.add(c)
+        tp += len(used_r)
+        fp += len(insts) - len(used_r)
+        fn += len(ids) - len(used_c)
+    return (2 * tp / max(2 * tp + fp + fn, 1)), fp
+
+
+@pytest.fixture(scope="module")
+def default_set():
+    return _scenes(PRESETS["default"], range(100, 110), 3)
+
+
+@pytest.fixture(scope="module")
+def hard_set():
+    return [make_scene(PRESETS["hard"], calib=CAL, roi=BIG_ROI, rng=s, right=False) for s in range(200, 208)]
+
+
+def test_nir_f1_on_default_scenes(default_set):
+    f1, _ = _f1(default_set, NirSegmenter(scale=SCALE))
+    assert f1 >= NIR_DEFAULT_F1
+
+
+def test_nir_beats_plain_otsu_on_default(default_set):
+    # measured: nir 0.64 (2 FP), otsu 0.38 (27 FP)
+    f_nir, fp_nir = _f1(default_set, NirSegmenter(scale=SCALE))
+    f_otsu, fp_otsu = _f1(default_set, OtsuSegmenter())
+    assert f_nir >= f_otsu + 0.15
+    assert fp_nir <= fp_otsu / 4
+
+
+def test_nir_no_false_positives_on_empty_frames():
+    # measured: 0 FPs on seeds 300-307 (3 over 60 larger frames, see docs)
+    empty = _scenes(PRESETS["default"], range(300, 304), 0)
+    assert all(not sc.gt["larvae"] for sc in empty)
+    seg = get("nir", scale=SCALE)
+    assert sum(len(seg.segment(sc.left)) for sc in empty) == 0
+    assert sum(len(OtsuSegmenter().segment(sc.left)) for sc in empty) > 8
+
+
+def test_nir_beats_otsu_on_hard(hard_set):
+    f_nir, fp_nir = _f1(hard_set, NirSegmenter(scale=SCALE))
+    f_otsu, fp_otsu = _f1(hard_set, OtsuSegmenter())
+    # measured: nir 0.18 (0 FP), otsu 0.02 (76 FP); on 60 scenes (seeds 1000-1059) 0.30 vs 0.05
+    assert f_nir - f_otsu >= 0.10
+    assert fp_nir <= fp_otsu / 5
+
+
+def test_nir_masks_match_truth_on_a_clean_larva():
+    sc = make_scene(PRESETS["easy"], calib=CAL, roi=ROI, rng=5, n_larvae=1, right=False)
+    insts = NirSegmenter(scale=SCALE).segment(sc.left)
+    assert len(insts) == 1
+    full = insts[0].full_mask(sc.left.shape)
+    truth = sc.left_instances == 1
+    assert (full & truth).sum() / (full | truth).sum() >= 0.7
+
+
+def test_hsv_f1_on_colour_scenes():
+    scenes = _scenes(replace(PRESETS["default"], color=True), range(400, 405), 3)
+    assert all(sc.left.ndim == 3 for sc in scenes)
+    f1, _ = _f1(scenes, HsvSegmenter())
+    assert f1 >= 0.95
+
+
+def test_hsv_rejects_grey_and_black_pixels_the_hue_0_trap():
+    img = np.zeros((60, 80, 3), np.uint8)
+    img[10:30, 10:40] = 128            # grey: hue 0, saturation 0
+    img[35:55, 10:40] = 3              # near black
+    img[10:50, 50:70] = (20, 20, 200)  # red (BGR)
+    seg = HsvSegmenter(HsvConfig(area_px=(50, 10000)))
+    mask = seg.color_mask(img)
+    assert not mask[10:30, 10:40].any() and not mask[35:55, 10:40].any()
+    assert mask[15:45, 55:65].all()
+    insts = seg.segment(img)
+    assert len(insts) == 1 and insts[0].bbox_xywh[0] >= 49
+
+
+def test_hsv_hue_ranges_are_degrees_and_validated():
+    img = np.zeros((20, 20, 3), np.uint8)
+    img[:, :10] = (200, 40, 40)        # blue, hue 240 deg
+    only_blue = HsvSegmenter(HsvConfig(hue_ranges_deg=((220.0, 260.0),), open_px=1, blur_sigma_px=0.0))
+    m = only_blue.color_mask(img)
+    assert m[:, :10].all() and not m[:, 10:].any()
+    for bad in (((30.0, 10.0),), ((-5.0, 10.0),), ((350.0, 370.0),), ()):
+        with pytest.raises(ValueError, match="hue"):
+            HsvConfig(hue_ranges_deg=bad)
+    with pytest.raises(ValueError, match="min_saturation"):
+        HsvConfig(min_saturation=300)
+
+
+@pytest.mark.parametrize("seg", [NirSegmenter(), OtsuSegmenter()])
+@pytest.mark.parametrize("bad", [np.zeros((40, 50, 4), np.uint8), np.zeros(100, np.uint8),
+                                 np.zeros((40, 50), np.float32), np.zeros((3, 50), np.uint8)])
+def test_bad_images_raise(seg, bad):
+    with pytest.raises(ValueError, match="image"):
+        seg.segment(bad)
+
+
+def test_hsv_needs_colour():
+    with pytest.raises(ValueError, match="colour"):
+        HsvSegmenter().segment(np.zeros((30, 30), np.uint8))
+
+
+def test_nir_config_validated():
+    with pytest.raises(ValueError, match="detect_scale"):
+        NirConfig(detect_scale=0.0)
+    with pytest.raises(ValueError, match="width_mm"):
+        NirConfig(width_mm=(5.0, 1.0))
+    with pytest.raises(ValueError, match="min_darkness"):
+        NirConfig(min_darkness=0.9, max_darkness=0.8)
+
