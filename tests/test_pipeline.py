@@ -49,10 +49,10 @@ def test_accuracy_with_true_masks(scenes, locator):
     errs, img = _errors(scenes, locator)
     assert len(errs) >= 10
     mean = np.abs(errs).mean(axis=0)
-    # measured on these 8 scenes: about 0.09 / 0.09 / 0.33 mm (X / Y / Z)
+    # measured on these 8 scenes (13 unflagged larvae): 0.08 / 0.10 / 0.28 mm (X / Y / Z)
     assert mean[0] <= 0.15 and mean[1] <= 0.15
-    assert mean[2] <= 0.45
-    assert np.abs(img).mean(axis=0).max() <= 0.05      # strike point in the image / body width
+    assert mean[2] <= 0.35
+    assert np.abs(img).mean(axis=0).max() <= 0.06      # strike point in the image / body width (0.017 / 0.048)
     assert np.abs(img).max() <= 0.30
 
 

@@ -60,6 +60,7 @@ class LocatorConfig:
     mask_template: bool = True              # mask-shaped templates (the body, not its shadow)
     mask_margin_px: int = 2
     core_fraction: float = 0.6              # template = body core: mask eroded by this share of the half-width
+    core_along_body: bool = True           # core match on the derivative along the body (drops lobes across it)
     core_depth_bias: float = 0.0            # core matches sit this many radii below the top surface
     min_window_px: int = 15
     max_window_px: int = 81
@@ -200,7 +201,8 @@ class Locator:
 
     # ------------------------------------------------------------ matching
     def match_rect(self, left, right, pts_rect: NDArray, window_px: int, *,
-                   instance: Instance | None = None, row_search_px: int = 0, erode_px: int = 0):
+                   instance: Instance | None = None, row_search_px: int = 0, erode_px: int = 0,
+                   along_dir_xy: NDArray | None = None):
         """Match rectified left points into the right image (ROI remaps only).
 
         With ``instance``, the template is mask-shaped: the instance's mask,
@@ -226,6 +228,12 @@ class Locator:
         L = self._to_epipolar(self._rect_roi(left, "left", x0, y0, w, h))
         R = self._to_epipolar(self._rect_roi(right, "right", x0, y0, w, h))
         pts = self._pts_to_epipolar(pts_rect - [x0, y0], (w, h))
+        if along_dir_xy is not None:
+            t = self._pts_to_epipolar(np.array([[0.0, 0.0], along_dir_xy], float), (w, h))
+            t = t[1] - t[0]  # direction in the matcher's frame (transposes and flips included)
+            t = t / (np.linalg.norm(t) + 1e-12)
+            L = _along(L, t)
+            R = _along(R, t)
         masks = None
         if instance is not None:
             M = self._to_epipolar(self._rect_mask_roi(instance, x0, y0, w, h))
@@ -371,7 +379,12 @@ class Locator:
             s_all = np.concatenate([[s_path[k0]], s_path[idx]])
             fit = _fit_profile(s_all[valid], d[valid], sig[valid])
         if fit is not None:
-            p_strike, d_strike, sig_d, length_mm, tangent = self._refine_3d(path, s_path, fit)
+            p_strike, d_strike, sig_d, length_mm, tangent, s_mid = self._refine_3d(path, s_path, fit)
+            if cfg.core_along_body:
+                t_m = time.perf_counter()
+                d_strike, sig_d = self._depth_along_body(tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid,
+                                                         d_strike, sig_d)
+                timings["match"] += _ms(t_m)
         elif not valid[0]:
             if reason0 != "outside_depth_range" or not np.isfinite(d[0]):
                 tgt.flags.append("low_match")
@@ -490,7 +503,38 @@ class Locator:
             if np.linalg.norm(b - a) > 0:
                 tangent = (b - a) / np.linalg.norm(b - a)
         d_mid, sd_mid = fit(np.array([s_mid]))
-        return p_mid, float(d_mid[0]), float(sd_mid[0]), length, tangent
+        return p_mid, float(d_mid[0]), float(sd_mid[0]), length, tangent, s_mid
+
+    def _depth_along_body(self, tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid, d_ref, sig_ref):
+        """The strike point's centreline disparity from the body's texture along its length.
+
+        The core is matched again on the image derivative along the body's
+        axis. A specular lobe on the cuticle runs along the body and moves
+        across it between the two views (a convex mirror's image lies about
+        r/2 behind the surface), which pulls a plain core match away from
+        the camera in proportion to the radius; the derivative along the
+        body removes the lobe and the cross-body shading and keeps the
+        segment bands. Falls back to ``d_ref`` when too few samples match or
+        the result disagrees with it by more than a pixel.
+        """
+        cfg, rig = self.config, self.rig
+        path = tgt.path_xy
+        ends = rig.rectify_points(path[[0, -1]], "left")
+        erode = max(1, int(round(cfg.core_fraction * tgt.body_width_px / 2)))
+        res = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, erode_px=erode,
+                              along_dir_xy=ends[1] - ends[0])
+        ok = np.asarray(res.valid, bool)
+        if ok.sum() < 3:
+            return d_ref, sig_ref
+        d = self._to_centreline(pts_rect, np.asarray(res.disparity_px, float), tgt.body_width_px / 2.0, ok)
+        sig = np.where(np.isfinite(res.sigma_px), res.sigma_px, 0.5)
+        fit = _fit_profile(s_all[ok], d[ok], sig[ok])
+        if fit is None:
+            return d_ref, sig_ref
+        d_mid, sd_mid = fit(np.array([s_mid]))
+        if not abs(d_mid[0] - d_ref) <= 1.0:
+            return d_ref, sig_ref
+        return float(d_mid[0]), float(sd_mid[0])
 
     def _tangent_3d(self, path, p2d, d) -> NDArray | None:
         if path is None or len(path) < 3:
@@ -553,6 +597,13 @@ class Locator:
         from .results import to_result_dict
         det = self.locate(left, right, instances=instances)
         return to_result_dict(det, left_image=left_image, right_image=right_image, include_masks=include_masks)
+
+
+def _along(img: NDArray, t: NDArray) -> NDArray[np.float32]:
+    """Derivative of the image along the direction ``t = (tx, ty)`` (smoothed Sobel)."""
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    return (t[0] * gx + t[1] * gy).astype(np.float32)
 
 
 def _merge(a, b, take_b):
