@@ -384,7 +384,9 @@ class Locator:
                 t_m = time.perf_counter()
                 d_strike, sig_d = self._depth_along_body(tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid,
                                                          d_strike, sig_d)
-                timings["match"] += _ms(t_m)
+                dt = time.perf_counter() - t_m
+                timings["match"] += 1e3 * dt
+                t += dt  # not counted again under "triangulate"
         elif not valid[0]:
             if reason0 != "outside_depth_range" or not np.isfinite(d[0]):
                 tgt.flags.append("low_match")
