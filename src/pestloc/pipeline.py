@@ -32,8 +32,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InputError
-from .matching import MatchConfig, match_points
+from .matching import MatchConfig
 from .rectification import StereoRig
+from .roi_matching import RoiMatcher
 from .segmentation import Segmenter
 from .segmentation import get as get_segmenter
 from .segmentation.base import ScaleHint
@@ -154,122 +155,20 @@ class Locator:
                 raise ValueError("`robot_from_camera` must be a 4x4 rigid transform")
             robot_from_camera = M
         self.robot_from_camera = robot_from_camera
-        self._maps = {side: cv2.initUndistortRectifyMap(*self._kdrp(side), rig.image_size_wh, cv2.CV_32FC1)
-                      for side in ("left", "right")}
+        self.matcher = RoiMatcher(rig, self.disparity_range_px, match_config=config.match,
+                                  mask_margin_px=config.mask_margin_px)
 
     # -------------------------------------------------------------- helpers
-    def _kdrp(self, side):
-        c = self.rig.calibration
-        cam = c.left if side == "left" else c.right
-        R, P = (self.rig.R1, self.rig.P1) if side == "left" else (self.rig.R2, self.rig.P2)
-        return cam.K, cam.dist, R, P
-
     def _default_workspace(self) -> tuple[float, float, float, float]:
         c = self.rig.calibration
         centre = -c.R.T @ c.T / 2.0  # midway between the camera centres, left frame
         sx, sy = self.config.workspace_size_mm
         return (centre[0] - sx / 2, centre[0] + sx / 2, centre[1] - sy / 2, centre[1] + sy / 2)
 
-    def _rect_roi(self, image, side, x0, y0, w, h) -> NDArray[np.float32]:
-        mx, my = self._maps[side]
-        H, W = mx.shape
-        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
-        out = np.zeros((h, w), np.float32)
-        if xa < xb and ya < yb:
-            out[ya - y0:yb - y0, xa - x0:xb - x0] = cv2.remap(
-                image, mx[ya:yb, xa:xb], my[ya:yb, xa:xb], cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
-        return out
-
-    def _to_epipolar(self, a: NDArray) -> NDArray:
-        """Rectified ROI -> matcher frame (search along +x, right image at x - d)."""
-        if self.rig.vertical:
-            a = a.T
-        if self.rig.baseline_sign < 0:
-            a = a[:, ::-1]
-        return np.ascontiguousarray(a)
-
-    def _pts_to_epipolar(self, pts_local: NDArray, roi_wh) -> NDArray:
-        p = pts_local.copy()
-        w, h = roi_wh
-        if self.rig.vertical:
-            p = p[:, ::-1]
-            w, h = h, w
-        if self.rig.baseline_sign < 0:
-            p[:, 0] = (w - 1) - p[:, 0]
-        return p
-
     # ------------------------------------------------------------ matching
-    def match_rect(self, left, right, pts_rect: NDArray, window_px: int, *,
-                   instance: Instance | None = None, row_search_px: int = 0, erode_px: int = 0,
-                   along_dir_xy: NDArray | None = None):
-        """Match rectified left points into the right image (ROI remaps only).
-
-        With ``instance``, the template is mask-shaped: the instance's mask,
-        rectified and dilated by ``config.mask_margin_px``, so that what lies
-        beside the body (its shadow, the leaf below it) does not steer the
-        match. Returns the matcher's result (disparity along the baseline,
-        > 0 in front of the rig).
-        """
-        dmin, dmax = self.disparity_range_px
-        half = window_px // 2 + row_search_px + 2
-        lo = np.floor(pts_rect.min(axis=0)).astype(int) - half
-        hi = np.ceil(pts_rect.max(axis=0)).astype(int) + half + 1
-        along = 1 if self.rig.vertical else 0
-        s = self.rig.baseline_sign
-        # the right image holds the match at (coordinate - s*d) along the baseline
-        reach = int(np.ceil(dmax)) + 8  # the matcher searches 3 px past the range, plus its kernel
-        if s > 0:
-            lo[along] -= reach
-        else:
-            hi[along] += reach
-        x0, y0 = int(lo[0]), int(lo[1])
-        w, h = int(hi[0] - lo[0]), int(hi[1] - lo[1])
-        L = self._to_epipolar(self._rect_roi(left, "left", x0, y0, w, h))
-        R = self._to_epipolar(self._rect_roi(right, "right", x0, y0, w, h))
-        pts = self._pts_to_epipolar(pts_rect - [x0, y0], (w, h))
-        if along_dir_xy is not None:
-            t = self._pts_to_epipolar(np.array([[0.0, 0.0], along_dir_xy], float), (w, h))
-            t = t[1] - t[0]  # direction in the matcher's frame (transposes and flips included)
-            t = t / (np.linalg.norm(t) + 1e-12)
-            L = _along(L, t)
-            R = _along(R, t)
-        masks = None
-        if instance is not None:
-            M = self._to_epipolar(self._rect_mask_roi(instance, x0, y0, w, h))
-            m = self.config.mask_margin_px if erode_px <= 0 else 0
-            if m > 0:
-                M = cv2.dilate(M, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * m + 1, 2 * m + 1)))
-            if erode_px > 0:
-                M = cv2.erode(M, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * erode_px + 1,) * 2))
-            hw = window_px // 2
-            Mp = np.pad(M, hw)
-            masks = []
-            for x, y in np.rint(pts).astype(int):
-                win = Mp[y:y + 2 * hw + 1, x:x + 2 * hw + 1] > 0
-                masks.append(win if win.shape == (2 * hw + 1, 2 * hw + 1) and win.sum() >= 9 else None)
-        cfg = replace(self.config.match, row_search_px=row_search_px)
-        return match_points(L, R, pts, disparity_range_px=(dmin, dmax), window_px=window_px,
-                            template_masks=masks, config=cfg)
-
-    def _rect_mask_roi(self, inst: Instance, x0, y0, w, h) -> NDArray[np.uint8]:
-        """The instance's mask in a rectified left ROI (nearest neighbour)."""
-        mx, my = self._maps["left"]
-        H, W = mx.shape
-        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
-        out = np.zeros((h, w), np.uint8)
-        if xa < xb and ya < yb:
-            ox, oy = inst.offset_xy
-            out[ya - y0:yb - y0, xa - x0:xb - x0] = cv2.remap(
-                inst.mask.astype(np.uint8), mx[ya:yb, xa:xb] - ox, my[ya:yb, xa:xb] - oy, cv2.INTER_NEAREST,
-                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return out
-
-    def right_rect_from(self, pts_rect: NDArray, d: NDArray) -> NDArray:
-        out = pts_rect.copy()
-        along = 1 if self.rig.vertical else 0
-        out[:, along] -= self.rig.baseline_sign * d
-        return out
+    def match_rect(self, left, right, pts_rect: NDArray, window_px: int, **kwargs):
+        """Match rectified left points into the right image (see `RoiMatcher.match`)."""
+        return self.matcher.match(left, right, pts_rect, window_px, **kwargs)
 
     # -------------------------------------------------------------- locate
     def locate(self, left: NDArray, right: NDArray, *, instances: list[Instance] | None = None) -> Detections:
@@ -599,13 +498,6 @@ class Locator:
         from .results import to_result_dict
         det = self.locate(left, right, instances=instances)
         return to_result_dict(det, left_image=left_image, right_image=right_image, include_masks=include_masks)
-
-
-def _along(img: NDArray, t: NDArray) -> NDArray[np.float32]:
-    """Derivative of the image along the direction ``t = (tx, ty)`` (smoothed Sobel)."""
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
-    return (t[0] * gx + t[1] * gy).astype(np.float32)
 
 
 def _merge(a, b, take_b):
