@@ -61,7 +61,7 @@ def locate(
     right: str = typer.Argument(..., help="Right image, or a folder / quoted glob of right images."),
     calib: Path = typer.Option(..., "--calib", help="Calibration JSON (or OpenCV YAML)."),
     out: Path = typer.Option(..., "--out", help="RESULT.json for one pair; a folder for many."),
-    segmenter: str = typer.Option("nir", "--segmenter", help="nir, otsu, hsv, maskrcnn or truth."),
+    segmenter: str = typer.Option("nir", "--segmenter", help="nir (default), otsu, hsv or truth (the scene's left_instances.png)."),
     depth_range_mm: tuple[float, float] = typer.Option((400.0, 600.0), "--depth-range-mm"),
     workspace_mm: tuple[float, float, float, float] = typer.Option(
         None, "--workspace-mm", help="XMIN XMAX YMIN YMAX in the left camera frame, mm."),
