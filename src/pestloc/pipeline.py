@@ -61,6 +61,7 @@ class LocatorConfig:
     mask_template: bool = True              # mask-shaped templates (the body, not its shadow)
     mask_margin_px: int = 2
     core_fraction: float = 0.6              # template = body core: mask eroded by this share of the half-width
+    along_weight: float = 1.0               # share of the along-body estimate in the strike point's disparity
     core_along_body: bool = True           # core match on the derivative along the body (drops lobes across it)
     core_depth_bias: float = 0.0            # core matches sit this many radii below the top surface
     min_window_px: int = 15
@@ -279,6 +280,10 @@ class Locator:
             fit = _fit_profile(s_all[valid], d[valid], sig[valid])
         if fit is not None:
             p_strike, d_strike, sig_d, length_mm, tangent, s_mid = self._refine_3d(path, s_path, fit)
+            if not self._plausible_length(length_mm, s_path[-1], d_strike):
+                fit = None  # the disparity profile is broken: keep the strike point's own match
+                p_strike, d_strike, sig_d, length_mm, tangent = p2d, float(d[0]), float(sig[0]), None, None
+        if fit is not None:
             if cfg.core_along_body:
                 t_m = time.perf_counter()
                 d_strike, sig_d = self._depth_along_body(tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid,
@@ -406,6 +411,14 @@ class Locator:
         d_mid, sd_mid = fit(np.array([s_mid]))
         return p_mid, float(d_mid[0]), float(sd_mid[0]), length, tangent, s_mid
 
+    def _plausible_length(self, length_mm, length_px, d) -> bool:
+        """A 3D body length between its image length at that depth and twice it (slopes up to 60 deg)."""
+        if length_mm is None or not length_px or not np.isfinite(d) or d <= 0:
+            return True
+        z = self.rig.f_rect * self.rig.baseline_mm / d
+        projected = length_px * z / self.rig.calibration.left.fx
+        return 0.8 * projected <= length_mm <= 2.0 * projected
+
     def _depth_along_body(self, tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid, d_ref, sig_ref):
         """The strike point's centreline disparity from the body's texture along its length.
 
@@ -435,7 +448,8 @@ class Locator:
         d_mid, sd_mid = fit(np.array([s_mid]))
         if not abs(d_mid[0] - d_ref) <= 1.0:
             return d_ref, sig_ref
-        return float(d_mid[0]), float(sd_mid[0])
+        a = cfg.along_weight
+        return float(a * d_mid[0] + (1 - a) * d_ref), float(np.hypot(a * sd_mid[0], (1 - a) * sig_ref))
 
     def _tangent_3d(self, path, p2d, d) -> NDArray | None:
         if path is None or len(path) < 3:
