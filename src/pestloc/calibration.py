@@ -110,24 +110,35 @@ def calibrate_stereo(left_images: list[NDArray], right_images: list[NDArray], bo
     if not sizes:
         raise CalibrationError("no image pairs given")
     h, w = sizes.pop()
-    obj, pts_l, pts_r, used, skipped = [], [], [], [], []
-    for name, L, R in zip(names, left_images, right_images):
-        cl, cr = find_corners(L, board), find_corners(R, board)
-        if cl is None or cr is None:
+    obj, (pts_l, pts_r), used, skipped = _collect_views(list(zip(left_images, right_images)), names, board,
+                                                         progress, "pair(s) with the board in both images")
+    return _calibrate_from_points(obj, pts_l, pts_r, (w, h), used, skipped)
+
+
+def _collect_views(views, names, board: Board, progress, what: str):
+    """Corners of every view (a tuple of images seen together); views missing the board anywhere are skipped.
+
+    Returns ``(object_points, points_per_camera, used, skipped)``; raises
+    `CalibrationError` with fewer than `MIN_PAIRS` usable views.
+    """
+    n_cams = len(views[0]) if views else 0
+    obj, pts, used, skipped = [], [[] for _ in range(n_cams)], [], []
+    for name, images in zip(names, views):
+        corners = [find_corners(im, board) for im in images]
+        missing = [side for side, c in zip(("left", "right"), corners) if c is None]
+        if missing:
             skipped.append(name)
-            side = "both images" if cl is None and cr is None else ("left" if cl is None else "right")
-            log.warning("board not found in %s (%s): pair skipped", name, side)
+            log.warning("board not found in %s (%s): skipped", name, " and ".join(missing) if n_cams > 1 else "image")
         else:
             obj.append(board.object_points())
-            pts_l.append(cl.astype(np.float32))
-            pts_r.append(cr.astype(np.float32))
+            for k, c in enumerate(corners):
+                pts[k].append(c.astype(np.float32))
             used.append(name)
         if progress is not None:
             progress()
     if len(used) < MIN_PAIRS:
-        raise CalibrationError(f"only {len(used)} usable pair(s) with the board in both images; "
-                               f"Zhang's method needs at least {MIN_PAIRS}")
-    return _calibrate_from_points(obj, pts_l, pts_r, (w, h), used, skipped)
+        raise CalibrationError(f"only {len(used)} usable {what}; Zhang's method needs at least {MIN_PAIRS}")
+    return obj, pts, used, skipped
 
 
 def _calibrate_from_points(obj, pts_l, pts_r, size_wh, used, skipped) -> CalibrationReport:
@@ -161,21 +172,8 @@ def calibrate_mono(images: list[NDArray], board: Board, *, names: list[str] | No
     if len(sizes) != 1:
         raise CalibrationError("images have different sizes" if sizes else "no images given")
     h, w = sizes.pop()
-    obj, pts, used, skipped = [], [], [], []
-    for name, im in zip(names, images):
-        c = find_corners(im, board)
-        if c is None:
-            skipped.append(name)
-            log.warning("board not found in %s: image skipped", name)
-        else:
-            obj.append(board.object_points())
-            pts.append(c.astype(np.float32))
-            used.append(name)
-        if progress is not None:
-            progress()
-    if len(used) < MIN_PAIRS:
-        raise CalibrationError(f"only {len(used)} usable image(s) with the board; "
-                               f"Zhang's method needs at least {MIN_PAIRS}")
+    obj, (pts,), used, skipped = _collect_views([(im,) for im in images], names, board, progress,
+                                                "image(s) with the board")
     rms, K, D, _, _ = cv2.calibrateCamera(obj, pts, (w, h), None, None)
     return Camera(K, D.ravel()), float(rms), used, skipped
 
