@@ -10,9 +10,12 @@ Scenes are ROI renders at full pixel scale (``--roi``, default the central
 recall (mask IoU >= 0.5, `pestloc.evaluation.evaluate`), mean mask IoU of
 matched unflagged larvae, overlapping larvae found, FPs per distractor kind,
 FPs on ``--empty`` empty frames, and the segmenter's time on one full
-3072x2048 frame (median of 5, ``--threads`` OpenCV threads).
+3072x2048 frame (median of 7, segmenters taking turns, ``--threads`` OpenCV threads).
 ``--stereo`` also runs the full `pestloc.pipeline.Locator` (hole check on
-and off) on the default scenes. Tuning used seeds 0-39; report on 1000+.
+and off) on the default scenes. ``--compare-nir OLD_NIR.py`` also scores
+and times another version of the nir module (``nir-cmp``) in the same run,
+so that timings on a loaded machine compare. Tuning used seeds 0-39;
+report on 1000+.
 """
 
 from __future__ import annotations
@@ -66,14 +69,17 @@ def _evaluate(scenes, results) -> dict:
                 ovl=(sum(t["match"] == "tp" for t in ovl), len(ovl)))
 
 
-def _time_full_frame(seg, frame, reps=5) -> float:
-    seg.segment(frame)
-    ts = []
+def _time_interleaved(pairs, reps=7) -> list[float]:
+    """Median ms of ``seg.segment(img)`` per (seg, img), the segmenters taking turns (fair on a loaded machine)."""
+    for seg, img in pairs:
+        seg.segment(img)
+    ts = [[] for _ in pairs]
     for _ in range(reps):
-        t = time.perf_counter()
-        seg.segment(frame)
-        ts.append(1e3 * (time.perf_counter() - t))
-    return float(np.median(ts))
+        for k, (seg, img) in enumerate(pairs):
+            t = time.perf_counter()
+            seg.segment(img)
+            ts[k].append(1e3 * (time.perf_counter() - t))
+    return [float(np.median(t)) for t in ts]
 
 
 def main() -> None:
@@ -85,6 +91,8 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--stereo", action="store_true", help="also run the pipeline with/without hole check")
+    ap.add_argument("--compare-nir", type=Path, default=None, metavar="NIR_PY",
+                    help="another version of nir.py (e.g. a copy of the old one): also scored and timed in this run")
     args = ap.parse_args()
     import numba
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
@@ -96,6 +104,14 @@ def main() -> None:
 
     cal = default_calibration(rng=0)
     segs = {"otsu": OtsuSegmenter(), "nir": NirSegmenter(scale=ScaleHint(cal.left.fx, (400.0, 600.0)))}
+    if args.compare_nir is not None:
+        import importlib.util
+        import sys
+        spec = importlib.util.spec_from_file_location("pestloc.segmentation._nir_compare", args.compare_nir)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod
+        spec.loader.exec_module(mod)
+        segs["nir-cmp"] = mod.NirSegmenter(scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
     roi = tuple(args.roi)
     seeds = range(*args.seeds)
     tag = lambda name: f"{'test' if seeds.start >= 1000 else 'tune'}_{name}"  # noqa: E731
@@ -125,10 +141,11 @@ def main() -> None:
     for name, seg in segs.items():
         fps = sum(len(seg.segment(s["left"])) for s in empty)
         print(f"{name:<9} empty    {len(empty):>3} FPs {fps} ({fps / max(len(empty), 1):.2f} per frame)")
-    for name, seg in list(segs.items()) + [("hsv", HsvSegmenter())]:
-        img = full_bgr if name == "hsv" else full
-        print(f"{name:<9} full 3072x2048 frame: {_time_full_frame(seg, img):.1f} ms "
-              f"(median of 5, {args.threads} OpenCV threads)")
+    timed = [(name, seg, full_bgr if name == "hsv" else full)
+             for name, seg in list(segs.items()) + [("hsv", HsvSegmenter())]]
+    for (name, _, _), ms in zip(timed, _time_interleaved([(seg, img) for _, seg, img in timed])):
+        print(f"{name:<9} full 3072x2048 frame: {ms:.1f} ms "
+              f"(median of 7, interleaved, {args.threads} OpenCV threads)")
     if args.stereo:
         from pestloc.pipeline import Locator, LocatorConfig
         from pestloc.rectification import StereoRig

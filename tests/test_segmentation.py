@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -21,7 +22,7 @@ ROI = (1152, 768, 768, 512)          # x, y, w, h of the 3072x2048 sensor, full 
 BIG_ROI = (768, 512, 1536, 1024)
 CAL = default_calibration(rng=0)
 SCALE = ScaleHint(CAL.left.fx, (400.0, 600.0))
-NIR_DEFAULT_F1 = 0.55  # measured 0.64 on `default_set` (0.72 on 60 larger scenes, see docs)
+NIR_DEFAULT_F1 = 0.58  # measured 0.65 on `default_set` (0.78 on 60 larger scenes, see docs)
 
 
 def _scenes(cfg, seeds, n_larvae):
@@ -70,7 +71,7 @@ def test_nir_f1_on_default_scenes(default_set):
 
 
 def test_nir_beats_plain_otsu_on_default(default_set):
-    # measured: nir 0.64 (2 FP), otsu 0.38 (27 FP)
+    # measured: nir 0.65 (3 FP), otsu 0.38 (27 FP)
     f_nir, fp_nir = _f1(default_set, NirSegmenter(scale=SCALE))
     f_otsu, fp_otsu = _f1(default_set, OtsuSegmenter())
     assert f_nir >= f_otsu + 0.15
@@ -157,3 +158,60 @@ def test_nir_config_validated():
     with pytest.raises(ValueError, match="min_darkness"):
         NirConfig(min_darkness=0.9, max_darkness=0.8)
 
+
+
+def _band(img, x0, y0, x1, y1, value, rng):
+    """A dark capsule-ish band with banded texture (a flat stand-in for a larva)."""
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    tex = 8.0 * np.sin((xx + yy) * 0.8)
+    img[y0:y1, x0:x1] = np.clip(value + tex + rng.normal(0, 2, tex.shape), 0, 255)
+
+
+def _iou(inst, truth):
+    m = inst.full_mask(truth.shape)
+    return (m & truth).sum() / (m | truth).sum()
+
+
+def test_fill_small_holes_keeps_a_curl_open():
+    from pestloc.segmentation.nir import _fill_small_holes
+    ring = np.zeros((80, 80), np.uint8)
+    cv2.circle(ring, (40, 40), 28, 1, thickness=12)     # a curled body: the inside stays open
+    out = _fill_small_holes(ring)
+    assert not out[40, 40] and out.sum() == ring.sum()
+    band = np.zeros((40, 120), np.uint8)
+    band[10:30, 10:110] = 1
+    band[19:21, 20:100] = 0                             # a specular stripe along the back: filled
+    assert _fill_small_holes(band)[20, 50] and _fill_small_holes(band).sum() == 20 * 100
+
+
+def test_touching_larvae_split_by_the_seam():
+    rng = np.random.default_rng(0)
+    img = np.clip(rng.normal(180, 2, (200, 300)), 0, 255).astype(np.uint8)
+    _band(img, 60, 70, 220, 86, 60, rng)                # two bodies side by side,
+    _band(img, 60, 88, 220, 104, 60, rng)
+    img[86:88, 60:220] = 130                            # a lighter seam between them
+    truth_a = np.zeros(img.shape, bool)
+    truth_a[70:86, 60:220] = True
+    truth_b = np.zeros(img.shape, bool)
+    truth_b[88:104, 60:220] = True
+    off = NirSegmenter(scale=SCALE, keep_all=True).segment(img)
+    assert max((_iou(i, truth_a) for i in off), default=0) < 0.5           # one merged mask
+    on = NirSegmenter(NirConfig(touch_fractions=(0.7, 0.85)), scale=SCALE, keep_all=True).segment(img)
+    assert max(_iou(i, truth_a) for i in on) >= 0.7 and max(_iou(i, truth_b) for i in on) >= 0.7
+
+
+def test_big_dark_components_split_by_raising_the_threshold():
+    rng = np.random.default_rng(1)
+    img = np.clip(rng.normal(180, 2, (400, 800)), 0, 255).astype(np.uint8)
+    img[200:230, 50:750] = 120                          # a long shadow band (darkness 0.33)
+    _band(img, 192, 230, 208, 380, 60, rng)             # two bodies touching it
+    _band(img, 492, 50, 508, 200, 60, rng)
+    truths = []
+    for x0, y0, y1 in ((192, 230, 380), (492, 50, 200)):
+        t = np.zeros(img.shape, bool)
+        t[y0:y1, x0:x0 + 16] = True
+        truths.append(t)
+    off = NirSegmenter(scale=SCALE, keep_all=True).segment(img)
+    assert all(max((_iou(i, t) for i in off), default=0) < 0.5 for t in truths)
+    on = NirSegmenter(NirConfig(split_steps=8), scale=SCALE, keep_all=True).segment(img)
+    assert all(max((_iou(i, t) for i in on), default=0) >= 0.6 for t in truths)

@@ -16,10 +16,18 @@ regions against the local leaf brightness, in two passes:
 2. Each candidate is refined at full resolution inside its box: the mask is
    the connected region darker than ``refine_fractions[0]`` of the
    candidate's own darkness level (a half-maximum rule, adapted per
-   candidate), closed and hole-filled, then opened with a disc of
-   ``open_fraction`` of the body width, which cuts thin attached bands
-   (leaf-edge shadows, veins) and narrow necks between larvae touching end
-   to side; each big piece is a candidate of its own. Shape filters in
+   candidate), closed, and its small holes filled (specular stripes; a
+   hole holding a disc of half the body width, the inside of a curled
+   larva, stays open so the curl keeps its band shape), then opened with a
+   disc of ``open_fraction`` of the body width, which cuts thin attached
+   bands (leaf-edge shadows, veins) and narrow necks between larvae
+   touching end to side; each big piece is a candidate of its own. Two
+   optional splits, off by default because they did not pay on the tuning
+   scenes (docs/segmentation.md): ``touch_fractions`` cuts larvae lying
+   side by side along a lighter seam (a watershed from darker cores), and
+   ``split_steps`` raises the threshold inside low-res components too big
+   for one larva (larvae joined by a shadow) instead of dropping them.
+   Shape filters in
    physical units (area in mm², width in mm, length in mm, elongation) use
    the focal length and the depth range; appearance filters reject what
    the generator's distractors imitate:
@@ -101,6 +109,11 @@ class NirConfig:
     min_texture: float = 0.035            # high-pass std / background inside the body (bands)
     cue_min_shading: float = -0.1         # a body cue is required: a rim as dark as a lit cylinder's,
     cue_min_texture: float = 0.06         # or clear banded texture (holes showing a lower leaf have neither)
+    touch_fractions: tuple[float, ...] = ()  # seam split of touching larvae: core levels, e.g. (0.7, 0.85)
+    touch_width_ratio: float = 0.75       # ... kept when the pieces are this much narrower than the whole
+    split_step: float = 1.15              # big low-res components: threshold raised by this factor
+    split_steps: int = 0                  # at most this many times (0: off, big components are dropped)
+    split_refine_ratio: float = 1.0       # a split seed is refined with at least this share of its threshold
     max_width_cv: float = 0.3             # width variation along the ridge of the mask
     min_edge_sharpness: float = 0.19      # boundary gradient / contrast (shadows are soft)
     scale: ScaleHint = field(default_factory=ScaleHint)
@@ -112,7 +125,10 @@ class NirConfig:
             raise ValueError(f"`blur_sigma_px` must be > 0, got {self.blur_sigma_px}")
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "open_fractions":
+            if f.name == "touch_fractions":
+                if not all(0 < a < 1 for a in v):
+                    raise ValueError(f"`touch_fractions` must be values in (0, 1) (or none), got {v}")
+            elif f.name == "open_fractions":
                 if not v or not all(0 <= a < 2 for a in v):
                     raise ValueError(f"`open_fractions` must be values in [0, 2), got {v}")
             elif f.name == "refine_fractions":
@@ -120,6 +136,8 @@ class NirConfig:
                     raise ValueError(f"`refine_fractions` must be increasing values in (0, 1), got {v}")
             elif isinstance(v, tuple) and not (0 < v[0] < v[1]):
                 raise ValueError(f"`{f.name}` must be (low, high) with 0 < low < high, got {v}")
+        if not (self.split_step > 1 and self.split_steps >= 0 and 0 < self.touch_width_ratio <= 1):
+            raise ValueError("need `split_step` > 1, `split_steps` >= 0, 0 < `touch_width_ratio` <= 1")
         if not 0 < self.min_darkness < self.max_darkness <= 1:
             raise ValueError("need 0 < `min_darkness` < `max_darkness` <= 1, "
                              f"got {self.min_darkness}, {self.max_darkness}")
@@ -152,6 +170,7 @@ class NirSegmenter:
         self.config = cfg
         self.keep_all = keep_all
         self.last_features: list[dict] = []
+        self.last_prefilter: list[dict] = []
 
     # ------------------------------------------------------------ public
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
@@ -178,6 +197,7 @@ class NirSegmenter:
         strong = (d8 >= int(np.ceil(thr * 255))) & (weak > 0)
         n, lab, st, _ = cv2.connectedComponentsWithStats(weak, connectivity=8)
         self.last_features = []
+        self.last_prefilter = []
         if n <= 1:
             return []
         seeded = np.bincount(lab[strong], minlength=n) > 0
@@ -188,15 +208,69 @@ class NirSegmenter:
         amin, amax = cfg.area_mm2[0] * (f / z1) ** 2, cfg.area_mm2[1] * (f / z0) ** 2
         lmin = cfg.length_mm[0] * f / z1
         out = []
+        seeds = []                                    # (low-res box x, y, w, h; seed crop; threshold used)
+        stl = st.tolist()
+        seeded_l, mean_l = seeded.tolist(), mean_dark.tolist()
         for i in range(1, n):
-            a = st[i, cv2.CC_STAT_AREA] / ds ** 2
-            if not seeded[i] or not 0.5 * amin <= a <= 2.0 * amax or mean_dark[i] < cfg.prefilter_darkness:
+            x, y, w, h, a = stl[i]
+            a /= ds ** 2
+            if a < 0.1 * amin and not self.keep_all:
                 continue
-            if max(st[i, 2], st[i, 3]) / ds < 0.6 * lmin:
+            seeded_i = seeded_l[i]
+            if seeded_i and a > 2.0 * amax and cfg.split_steps > 0:
+                seeds += self._split_big(d8[y:y + h, x:x + w], lab[y:y + h, x:x + w] == i, (x, y),
+                                         thr * cfg.hysteresis_ratio, amin * ds ** 2, amax * ds ** 2, lmin * ds)
                 continue
-            for inst, feat in self._refine(grey, bg, lab, st, i, thr, floor):
+            why = ("unseeded" if not seeded_i else "lowres_area" if not 0.5 * amin <= a <= 2.0 * amax
+                   else "lowres_darkness" if mean_l[i] < cfg.prefilter_darkness
+                   else "lowres_length" if max(w, h) / ds < 0.6 * lmin else None)
+            if why is not None:
+                if self.keep_all and a >= 0.1 * amin:
+                    self.last_prefilter.append(dict(reason=why, bbox_px=(int(x / ds), int(y / ds),
+                                                                         int(np.ceil(w / ds)), int(np.ceil(h / ds)))))
+                continue
+            seeds.append(((x, y, w, h), lab[y:y + h, x:x + w] == i, 0.0))
+        for box, seed, t_used in seeds:
+            for inst, feat in self._refine(grey, bg, box, seed, thr, floor, t_used * cfg.split_refine_ratio):
                 out.append(inst)
                 self.last_features.append(feat)
+        return out
+
+    def _split_big(self, d8c, comp, xy, t0, amin, amax, lmin):
+        """Seeds inside a low-res component too big for one larva (larvae joined by a shadow).
+
+        The darkness threshold is raised in ``split_step`` steps inside the
+        component (a component tree, as in MSER) until its pieces are larva
+        sized; each such piece, darker on average than ``prefilter_darkness``
+        and long enough, is a seed refined with at least that threshold.
+        Areas and lengths are in low-res pixels.
+        """
+        cfg = self.config
+        out = []
+        todo = [(comp, t0)]
+        while todo:
+            region, t = todo.pop()
+            for _ in range(cfg.split_steps):
+                t *= cfg.split_step
+                if t >= cfg.max_darkness:
+                    break
+                sub = (region & (d8c >= int(np.ceil(t * 255)))).astype(np.uint8)
+                n, lab, st, _ = cv2.connectedComponentsWithStats(sub, connectivity=8)
+                pieces = [j for j in range(1, n) if st[j, cv2.CC_STAT_AREA] >= 0.5 * amin]
+                if not pieces:
+                    break
+                if len(pieces) == 1 and st[pieces[0], cv2.CC_STAT_AREA] > 2.0 * amax:
+                    region = lab == pieces[0]
+                    continue
+                for j in pieces:
+                    piece = lab == j
+                    x, y, w, h = (int(v) for v in st[j, :4])
+                    if st[j, cv2.CC_STAT_AREA] > 2.0 * amax:
+                        todo.append((piece, t))
+                    elif (max(w, h) >= 0.6 * lmin
+                          and float(d8c[piece].mean()) / 255.0 >= cfg.prefilter_darkness):
+                        out.append(((xy[0] + x, xy[1] + y, w, h), piece[y:y + h, x:x + w], t))
+                break
         return out
 
     # ----------------------------------------------------------- helpers
@@ -210,19 +284,21 @@ class NirSegmenter:
         otsu = cv2.threshold(sample.reshape(1, -1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)[0] / 255.0
         return float(max(otsu, cfg.min_darkness))
 
-    def _refine(self, grey, bg, lab, st, i, thr, floor):
-        """Accepted full-resolution (instance, features) of low-res component `i`.
+    def _refine(self, grey, bg, box, seed_lr, thr, floor, t_min=0.0):
+        """Accepted full-resolution (instance, features) of one low-res seed.
 
-        The mask is the region darker than ``refine_fractions[0]`` of the
-        candidate's level; when no piece of it passes the filters, the next,
-        higher fractions are tried (lighter attached shadows and touching
-        neighbours then come apart).
+        ``box`` is the seed's low-res box, ``seed_lr`` its mask there. The
+        mask is the region darker than ``refine_fractions[0]`` of the
+        candidate's level (and than `t_min`, the threshold that split it
+        off a bigger component); when no piece of it passes the filters,
+        the next, higher fractions are tried (lighter attached shadows and
+        touching neighbours then come apart).
         """
         cfg = self.config
         H, W = grey.shape
         ds = cfg.detect_scale
         pad = int(np.ceil(cfg.width_mm[1] * cfg.scale.focal_px / cfg.scale.depth_range_mm[0] * 0.5)) + 4
-        x, y, w, h = st[i, :4]
+        x, y, w, h = box
         X0, Y0 = max(int(x / ds) - pad, 0), max(int(y / ds) - pad, 0)
         X1, Y1 = min(int((x + w) / ds) + pad, W), min(int((y + h) / ds) + pad, H)
         s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), cfg.blur_sigma_px).astype(np.float32)
@@ -233,8 +309,10 @@ class NirSegmenter:
         size = (X1 - X0, Y1 - Y0)
         bgu = cv2.warpAffine(bg[ly0:ly1, lx0:lx1].astype(np.float32), M, size,
                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-        seed = cv2.warpAffine((lab[ly0:ly1, lx0:lx1] == i).astype(np.uint8), M, size,
-                              flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+        seed_c = np.zeros((ly1 - ly0, lx1 - lx0), np.uint8)
+        sy, sx = y - ly0, x - lx0
+        seed_c[sy:sy + h, sx:sx + w] = seed_lr[:seed_c.shape[0] - sy, :seed_c.shape[1] - sx]
+        seed = cv2.warpAffine(seed_c, M, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
         if not seed.any():
             return []
         d = (bgu - s) / np.maximum(bgu, floor)
@@ -242,7 +320,7 @@ class NirSegmenter:
         level = float(np.percentile(d[seed], 75))
         first: list = []
         for frac in cfg.refine_fractions:
-            t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio)
+            t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio, t_min)
             n2, lab2 = cv2.connectedComponents(((d >= t) & (d <= cfg.max_darkness)).astype(np.uint8),
                                                connectivity=8)
             if n2 <= 1:
@@ -256,10 +334,11 @@ class NirSegmenter:
                                         else on_seed == on_seed.max()):
                     mask = cv2.morphologyEx((lab2 == j).astype(np.uint8), cv2.MORPH_CLOSE,
                                             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
-                    ff = np.pad(mask, 1)
-                    cv2.floodFill(ff, None, (0, 0), 2)
-                    mask = ff[1:-1, 1:-1] != 2                      # holes (specular stripes) filled
-                    for part in self._split(mask, open_fraction):
+                    mask = _fill_small_holes(mask)
+                    parts = self._split(mask, open_fraction)
+                    if len(parts) == 1 and cfg.touch_fractions:
+                        parts = self._split_touching(parts[0], d, level)
+                    for part in parts:
                         feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok)
                         feat["ok"] = self._accept(feat)
                         ys, xs = np.nonzero(part)
@@ -272,6 +351,41 @@ class NirSegmenter:
                 if any(f["ok"] for _, f in found):
                     return found if self.keep_all else [r for r in found if r[1]["ok"]]
         return first if self.keep_all else []
+
+    def _split_touching(self, mask: NDArray[np.bool_], d: NDArray, level: float) -> list[NDArray[np.bool_]]:
+        """Split larvae lying side by side or end to end by the lighter seam between them.
+
+        Cores darker than ``touch_fractions`` of the level are opened with a
+        3x3 disc; two or more big cores become markers of a watershed of the
+        darkness inside the mask. The split is kept when every piece is larva
+        shaped (`_shape_ok`) and the pieces are narrower than the whole
+        (ratio below ``touch_width_ratio``) or the whole fails the shape filters.
+        """
+        cfg = self.config
+        area = float(mask.sum())
+        m8 = mask.astype(np.uint8)
+        for frac in cfg.touch_fractions:
+            core = cv2.morphologyEx((mask & (d >= frac * level)).astype(np.uint8), cv2.MORPH_OPEN,
+                                    cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
+            n, lab, st, _ = cv2.connectedComponentsWithStats(core, connectivity=4)
+            big = [j for j in range(1, n) if st[j, cv2.CC_STAT_AREA] >= cfg.min_part_fraction * area]
+            if len(big) < 2:
+                continue
+            markers = np.zeros(mask.shape, np.int32)
+            for k, j in enumerate(big, start=1):
+                markers[lab == j] = k
+            markers[~mask] = len(big) + 1
+            elev = np.clip(255.0 * (1.0 - d / max(level, 1e-6)), 0, 255).astype(np.uint8)
+            cv2.watershed(cv2.cvtColor(elev, cv2.COLOR_GRAY2BGR), markers)
+            parts = [(markers == k) & mask for k in range(1, len(big) + 1)]
+            shapes = [_shape(p.astype(np.uint8), level) for p in parts]
+            if not all(self._shape_ok(f) for f in shapes):
+                continue
+            whole = _shape(m8, level)
+            narrower = max(f["width_px"] for f in shapes) < cfg.touch_width_ratio * whole["width_px"]
+            if narrower or not self._shape_ok(whole):
+                return parts
+        return [mask]
 
     def _split(self, mask: NDArray[np.bool_], open_fraction: float) -> list[NDArray[np.bool_]]:
         """Open the mask with a disc of `open_fraction` of the body width; one part per big piece.
@@ -310,15 +424,66 @@ class NirSegmenter:
 
     def _accept(self, ft: dict) -> bool:
         """Shape filters, then the appearance filters (module doc)."""
+        return not self.failed_filters(ft)
+
+    def failed_filters(self, ft: dict) -> list[str]:
+        """Names of the filters that features `ft` fail (empty: accepted); for diagnostics."""
         cfg = self.config
-        if ft.get("shape_only") or not self._shape_ok(ft):
-            return False
-        return bool(ft["median_darkness"] <= cfg.max_median_darkness
-                    and (ft["darkness_std"] >= cfg.min_darkness_std
-                         or (ft["shading"] >= cfg.min_shading and ft["darkness_std"] >= cfg.min_darkness_std_shaded))
-                    and ft["texture"] >= cfg.min_texture
-                    and (ft["shading"] >= cfg.cue_min_shading or ft["texture"] >= cfg.cue_min_texture)
-                    and ft["width_cv"] <= cfg.max_width_cv and ft["edge_sharpness"] >= cfg.min_edge_sharpness)
+        f = cfg.scale.focal_px
+        z0, z1 = cfg.scale.depth_range_mm
+        amin, amax = cfg.area_mm2[0] * (f / z1) ** 2, cfg.area_mm2[1] * (f / z0) ** 2
+        wmin, wmax = cfg.width_mm[0] * f / z1, cfg.width_mm[1] * f / z0
+        lmin, lmax = cfg.length_mm[0] * f / z1, cfg.length_mm[1] * f / z0
+        checks = {
+            "area": amin <= ft["area_px"] <= amax, "width": wmin <= ft["width_px"] <= wmax,
+            "length": lmin <= ft["length_px"] <= lmax, "elongation": ft["elongation"] >= cfg.min_elongation,
+            "level": ft["level"] >= cfg.min_level}
+        if not ft.get("shape_only"):
+            checks.update({
+                "median_darkness": ft["median_darkness"] <= cfg.max_median_darkness,
+                "darkness_std": (ft["darkness_std"] >= cfg.min_darkness_std
+                                 or (ft["shading"] >= cfg.min_shading
+                                     and ft["darkness_std"] >= cfg.min_darkness_std_shaded)),
+                "texture": ft["texture"] >= cfg.min_texture,
+                "body_cue": ft["shading"] >= cfg.cue_min_shading or ft["texture"] >= cfg.cue_min_texture,
+                "width_cv": ft["width_cv"] <= cfg.max_width_cv,
+                "edge_sharpness": ft["edge_sharpness"] >= cfg.min_edge_sharpness})
+        bad = [k for k, v in checks.items() if not v]
+        return bad or (["appearance_skipped"] if ft.get("shape_only") else [])
+
+
+def _fill_small_holes(m8: NDArray[np.uint8]) -> NDArray[np.bool_]:
+    """Fill the holes of a mask (specular stripes along the back) but not wide ones.
+
+    A hole that holds a disc of half the body width (the inside of a curled
+    larva's ring) stays open, so a curl keeps its band shape.
+    """
+    ff = np.pad(m8, 1)
+    cv2.floodFill(ff, None, (0, 0), 2)
+    filled = ff[1:-1, 1:-1] != 2
+    holes = filled & (m8 == 0)
+    if not holes.any():
+        return filled
+    dist = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    half = float(dist.max())                               # about half the body width
+    hd = cv2.distanceTransform(np.pad(holes.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    if hd.max() < 0.5 * half:
+        return filled
+    n, lab = cv2.connectedComponents(holes.astype(np.uint8), connectivity=4)
+    wide = np.zeros(n, bool)
+    wide[np.unique(lab[hd >= 0.5 * half])] = True
+    wide[0] = False
+    return filled & ~wide[lab]
+
+
+def _shape(m8: NDArray[np.uint8], level: float) -> dict:
+    """Area, width (4 x mean inner distance: a long band of width w has mean distance w / 4),
+    length and elongation of a mask in pixels; ``_dist`` is its distance transform."""
+    area = float(m8.sum())
+    dist = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    width = 4.0 * float(dist[m8 > 0].mean()) if area else 0.0
+    return dict(area_px=area, width_px=width, length_px=area / max(width, 1.0),
+                elongation=area / max(width, 1.0) ** 2, level=level, _dist=dist)
 
 
 def _features(mask: NDArray[np.bool_], d: NDArray, s: NDArray, bgu: NDArray, level: float,
@@ -329,11 +494,8 @@ def _features(mask: NDArray[np.bool_], d: NDArray, s: NDArray, bgu: NDArray, lev
     features first; appearance features are skipped (``shape_only``) if it fails.
     """
     m8 = mask.astype(np.uint8)
-    area = float(m8.sum())
-    dist = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    width = 4.0 * float(dist[mask].mean())           # a long band of width w has mean distance w / 4
-    shape = dict(area_px=area, width_px=width, length_px=area / max(width, 1.0),
-                 elongation=area / max(width, 1.0) ** 2, level=level)
+    shape = _shape(m8, level)
+    dist = shape.pop("_dist")
     if shape_ok is not None and not shape_ok(shape):
         return dict(shape, shape_only=True)
     ridge = (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8))) & (dist > 1.0)
