@@ -58,13 +58,13 @@ def _result(instances, shape_hw) -> dict:
                          "score": float(t.score)} for i, t in enumerate(instances)]}
 
 
-def _evaluate(scenes, results) -> dict:
+def _evaluate(scenes, results, *, ap=False) -> dict:
     from pestloc.evaluation import EvaluationConfig, SceneTruth, evaluate
     truths = [SceneTruth(f"s{i}", s["gt"], s["inst"]) for i, s in enumerate(scenes)]
-    rep = evaluate(truths, results, config=EvaluationConfig(compute_ap=False))
+    rep = evaluate(truths, results, config=EvaluationConfig(compute_ap=ap))
     ious = [t["iou"] for t in rep["per_target"] if t["match"] == "tp" and not t["flags"]]
     ovl = [t for t in rep["per_target"] if t["gt_id"] is not None and "overlapping" in t["flags"]]
-    return dict(det=rep["detection"], fp_kinds=rep["fp_on_distractors"],
+    return dict(det=rep["detection"], fp_kinds=rep["fp_on_distractors"], seg=rep.get("segmentation") or {},
                 miou=float(np.mean(ious)) if ious else float("nan"),
                 ovl=(sum(t["match"] == "tp" for t in ovl), len(ovl)))
 
@@ -93,6 +93,9 @@ def main() -> None:
     ap.add_argument("--stereo", action="store_true", help="also run the pipeline with/without hole check")
     ap.add_argument("--compare-nir", type=Path, default=None, metavar="NIR_PY",
                     help="another version of nir.py (e.g. a copy of the old one): also scored and timed in this run")
+    ap.add_argument("--maskrcnn", default=None, metavar="MODEL.onnx",
+                    help="also score and time the maskrcnn segmenter ('shipped' for the packaged model)")
+    ap.add_argument("--ap", action="store_true", help="also compute COCO mask AP / AP50 / AP75 per row")
     args = ap.parse_args()
     import numba
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
@@ -112,6 +115,10 @@ def main() -> None:
         sys.modules[spec.name] = mod
         spec.loader.exec_module(mod)
         segs["nir-cmp"] = mod.NirSegmenter(scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
+    if args.maskrcnn is not None:
+        from pestloc.segmentation.maskrcnn import MaskRcnnSegmenter
+        segs["maskrcnn"] = MaskRcnnSegmenter(None if args.maskrcnn == "shipped" else args.maskrcnn,
+                                             scale=ScaleHint(cal.left.fx, (400.0, 600.0)), threads=args.threads)
     roi = tuple(args.roi)
     seeds = range(*args.seeds)
     tag = lambda name: f"{'test' if seeds.start >= 1000 else 'tune'}_{name}"  # noqa: E731
@@ -132,12 +139,14 @@ def main() -> None:
     for name, seg, dname in rows:
         scenes = colour if dname == "colour" else sets[dname]
         res = [_result(seg.segment(s["left"]), s["inst"].shape) for s in scenes]
-        r = _evaluate(scenes, res)
+        r = _evaluate(scenes, res, ap=args.ap)
         det = r["det"]
         kinds = ", ".join(f"{k} {v}" for k, v in r["fp_kinds"].items())
+        aps = (" AP {ap:.3f} AP50 {ap50:.3f} AP75 {ap75:.3f}".format(**{k: v or 0.0 for k, v in r["seg"].items()})
+               if args.ap and r["seg"] else "")
         print(f"{name:<9} {dname:<8} {len(scenes):>3} {det['f1'] or 0:>6.3f} {det['precision'] or 0:>6.3f} "
               f"{det['recall'] or 0:>6.3f} {r['miou']:>5.2f} {r['ovl'][0]:>3}/{r['ovl'][1]:<2}  "
-              f"fp {det['fp']}: {kinds}")
+              f"fp {det['fp']}: {kinds}{aps}")
     for name, seg in segs.items():
         fps = sum(len(seg.segment(s["left"])) for s in empty)
         print(f"{name:<9} empty    {len(empty):>3} FPs {fps} ({fps / max(len(empty), 1):.2f} per frame)")

@@ -44,6 +44,7 @@ def synth(
     larvae: int = typer.Option(None, "--larvae", help="Force this many larvae per scene."),
     markers: int = typer.Option(0, "--markers", help="Bright disc markers per scene (geometry checks)."),
     jpeg: int = typer.Option(None, "--jpeg", help="JPEG round-trip quality (0 = off)."),
+    left_only: bool = typer.Option(False, "--left-only", help="Render only the left view (segmenter training data)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Render seeded synthetic NIR stereo scenes (images, instance maps, calib.json, gt.json, COCO)."""
@@ -90,7 +91,7 @@ def synth(
     try:
         folders = write_dataset(out, n_scenes=scenes, seed=seed, config=cfg, calib=calib, roi=roi,
                                 chessboards=chessboards, board_wh=board_wh, square_mm=square_mm,
-                                n_larvae=larvae, progress=progress)
+                                n_larvae=larvae, progress=progress, right=not left_only)
     except ValueError as e:  # e.g. a rig file with a distortion model the renderer cannot invert
         raise InputError(f"cannot render with these settings: {e}") from None
     typer.echo(f"wrote {len(folders)} scenes to {out}" + (f" and {chessboards} chessboard pairs" if chessboards

@@ -1,7 +1,7 @@
 """Segmentation backends behind one small protocol, selected by name.
 
 >>> sorted(available())
-['hsv', 'nir', 'otsu', 'truth']
+['hsv', 'maskrcnn', 'nir', 'otsu', 'truth']
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ _BACKENDS = {
     "otsu": "pestloc.segmentation.nir:OtsuSegmenter",
     "hsv": "pestloc.segmentation.hsv:HsvSegmenter",
     "truth": "pestloc.segmentation.truth:TruthSegmenter",
+    "maskrcnn": "pestloc.segmentation.maskrcnn:MaskRcnnSegmenter",
 }
 
 

@@ -20,16 +20,23 @@ SCENE_FILES = ("left.png", "right.png", "left_instances.png", "right_instances.p
 
 
 def write_scene(folder: str | os.PathLike, scene: Scene) -> list[Path]:
-    """Write the six files of one scene into `folder` (created); returns their paths."""
+    """Write the six files of one scene into `folder` (created); returns their paths.
+
+    A scene rendered without its right view (``make_scene(right=False)``)
+    gets four files: no ``right.png`` and ``right_instances.png``.
+    """
     folder = Path(folder)
-    paths = [folder / n for n in SCENE_FILES]
-    io.write_image(paths[0], scene.left)
-    io.write_image(paths[1], scene.right)
-    io.write_image(paths[2], scene.left_instances.astype(np.uint16))
-    io.write_image(paths[3], scene.right_instances.astype(np.uint16))
-    io.write_calibration(paths[4], scene.calib)
-    io.write_json(paths[5], scene.gt)
-    return paths
+    left, right, left_inst, right_inst, calib, gt = (folder / n for n in SCENE_FILES)
+    io.write_image(left, scene.left)
+    io.write_image(left_inst, scene.left_instances.astype(np.uint16))
+    written = [left, left_inst]
+    if scene.right is not None:
+        io.write_image(right, scene.right)
+        io.write_image(right_inst, scene.right_instances.astype(np.uint16))
+        written = [left, right, left_inst, right_inst]
+    io.write_calibration(calib, scene.calib)
+    io.write_json(gt, scene.gt)
+    return written + [calib, gt]
 
 
 def coco_annotations(instances: np.ndarray, image_id: int, first_ann_id: int) -> list[dict]:
@@ -60,13 +67,14 @@ def _check_out_dir(out_dir: Path) -> None:
 def write_dataset(out_dir: str | os.PathLike, *, n_scenes: int, seed: int = 0,
                   config: SceneConfig = PRESETS["default"], calib: StereoCalibration | None = None,
                   roi=None, chessboards: int = 0, board_wh: tuple[int, int] = (9, 6), square_mm: float = 30.0,
-                  n_larvae: int | None = None, progress: bool = True) -> list[Path]:
+                  n_larvae: int | None = None, progress: bool = True, right: bool = True) -> list[Path]:
     """Write `n_scenes` scenes ``scene_NNN/``, ``coco_left.json`` and optional chessboard pairs.
 
     Scene ``i`` uses ``np.random.default_rng([seed, i])``: it does not depend
     on `n_scenes`, and the same seed gives the same bytes.
 
-    `n_larvae` forces the number of larvae in every scene. Raises
+    `n_larvae` forces the number of larvae in every scene; ``right=False``
+    renders only the left view (a training set for a segmenter needs no more). Raises
     `InputError` for bad counts, an unusable ROI or an unwritable folder.
 
     Returns
@@ -99,7 +107,7 @@ def write_dataset(out_dir: str | os.PathLike, *, n_scenes: int, seed: int = 0,
     try:
         for i in range(int(n_scenes)):
             scene = make_scene(config, calib=full, roi=roi, rng=np.random.default_rng([int(seed), i]),
-                               n_larvae=n_larvae)
+                               n_larvae=n_larvae, right=right)
             scene.gt["seed"] = int(seed)
             name = f"scene_{i:0{width}d}"
             write_scene(out_dir / name, scene)

@@ -1,0 +1,92 @@
+"""ONNX export of a trained pestloc Mask R-CNN (``pestloc export``), and the torch/ONNX agreement check.
+
+The exported graph is `ExportWrapper`: one crop ``(1, C, H, W)`` float32 in
+0..255 (H, W multiples of 32, dynamic) to ``boxes``, ``scores`` and the
+low-resolution ``masks`` of up to ``max_detections`` larvae. The model's
+`ModelConfig` and its training summary travel in the ONNX metadata
+(``pestloc_config``, ``pestloc_info``), so the segmenter needs nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from .model import ExportWrapper, TorchRunner, load_checkpoint
+
+
+def export_onnx(checkpoint: str | Path, out: str | Path, *, opset: int = 17, info: dict | None = None) -> Path:
+    """Write the ONNX model of a ``pestloc train`` checkpoint; returns its path."""
+    import onnx
+
+    model, cfg, ck = load_checkpoint(checkpoint)
+    model.eval()
+    wrapper = ExportWrapper(model, cfg).eval()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    S = cfg.crop_px
+    dummy = torch.from_numpy(np.random.default_rng(0).uniform(60, 200, (1, cfg.in_channels, S, S)).astype(np.float32))
+    with warnings.catch_warnings():  # the TorchScript-based exporter's deprecation and tracer warnings
+        warnings.simplefilter("ignore")
+        torch.onnx.export(wrapper, (dummy,), str(out), opset_version=opset, input_names=["image"],
+                          output_names=["boxes", "scores", "masks"], dynamo=False,
+                          dynamic_axes={"image": {2: "height", 3: "width"}, "boxes": {0: "n"},
+                                        "scores": {0: "n"}, "masks": {0: "n"}})
+    m = onnx.load(str(out))
+    summary = {"iteration": ck.get("iteration"), "best_ap50": ck.get("best_ap50"),
+               "train": ck.get("train"), "history": ck.get("history", [])[-1:], **(info or {})}
+    for key, value in (("pestloc_config", cfg.to_dict()), ("pestloc_info", summary)):
+        prop = m.metadata_props.add()
+        prop.key, prop.value = key, json.dumps(value, default=str)
+    onnx.save(m, str(out))
+    return out
+
+
+def mask_iou_pairs(a: list, b: list) -> list[float]:
+    """Best mask IoU of each instance of `a` among those of `b` (full-image placement)."""
+    out = []
+    for ia in a:
+        best = 0.0
+        ax, ay = ia.offset_xy
+        ah, aw = ia.mask.shape
+        for ib in b:
+            bx, by = ib.offset_xy
+            bh, bw = ib.mask.shape
+            x0, y0, x1, y1 = min(ax, bx), min(ay, by), max(ax + aw, bx + bw), max(ay + ah, by + bh)
+            ma = np.zeros((y1 - y0, x1 - x0), bool)
+            mb = ma.copy()
+            ma[ay - y0:ay - y0 + ah, ax - x0:ax - x0 + aw] = ia.mask
+            mb[by - y0:by - y0 + bh, bx - x0:bx - x0 + bw] = ib.mask
+            u = (ma | mb).sum()
+            best = max(best, float((ma & mb).sum() / u) if u else 0.0)
+        out.append(best)
+    return out
+
+
+def compare_torch_onnx(checkpoint: str | Path, onnx_path: str | Path, images: list[np.ndarray], **segmenter_kw) -> dict:
+    """Run the same crop-based segmenter with the torch model and with ONNX Runtime on `images`.
+
+    Returns the number of detections of each and the per-detection mask IoU
+    of the torch detections against the ONNX ones (min, mean).
+    """
+    from ..segmentation.maskrcnn import MaskRcnnSegmenter
+
+    model, cfg, _ = load_checkpoint(checkpoint)
+    model.eval()
+    seg_t = MaskRcnnSegmenter(runner=TorchRunner(model, cfg), in_channels=cfg.in_channels, **segmenter_kw)
+    seg_o = MaskRcnnSegmenter(onnx_path, **segmenter_kw)
+    ious, n_t, n_o = [], 0, 0
+    for img in images:
+        dt, do = seg_t.segment(img), seg_o.segment(img)
+        n_t, n_o = n_t + len(dt), n_o + len(do)
+        ious.extend(mask_iou_pairs(dt, do))
+        ious.extend(mask_iou_pairs(do, dt))
+    if not ious:
+        raise InputError("no detection on the check images: nothing to compare")
+    return {"torch_detections": n_t, "onnx_detections": n_o, "min_iou": float(min(ious)),
+            "mean_iou": float(np.mean(ious))}

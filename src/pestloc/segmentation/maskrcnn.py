@@ -1,0 +1,317 @@
+"""``maskrcnn``: a learned instance segmenter, Mask R-CNN on crops, run by ONNX Runtime.
+
+1. Proposals: regions darker than the leaf around them (`pestloc.learn.crops`),
+   generous, at half resolution; crops of 96-320 px around them at full
+   resolution (thin larvae keep their 6 px).
+2. The network (`pestloc.learn.model`, exported by ``pestloc export``) runs on
+   each crop: boxes, scores and 56x56 mask probabilities.
+3. Each mask is pasted into its box, detections seen by two crops are merged
+   (the one not cut by its crop's edge wins), and each mask is optionally
+   *refined against the image*: inside its box, the pixels darker than half
+   of the body's own darkness level (relative to the local leaf brightness),
+   within a few pixels of the network's mask. The network's mask decides
+   what is a larva; the image decides where its edge lies.
+
+Inference needs only ONNX Runtime (the ``onnx`` extra); torch is not imported.
+A small model trained on generator scenes ships in ``pestloc/data``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import InputError
+from ..learn.crops import CropLayout, ProposalConfig, layout_crops, propose
+from ..types import Instance
+from .base import ScaleHint, to_grey
+
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "maskrcnn_lite.onnx"
+
+# crop (1, C, H, W) float32 0..255 -> boxes (N, 4), scores (N,), masks (N, M, M)
+CropRunner = Callable[[NDArray[np.float32]], tuple[NDArray, NDArray, NDArray]]
+
+
+@dataclass(frozen=True)
+class MaskRcnnConfig:
+    """Tunables of `MaskRcnnSegmenter` (the network's own settings travel with the model)."""
+
+    score_threshold: float = 0.5
+    mask_threshold: float = 0.5
+    refine: bool = True                  # refine each mask against the image
+    refine_fraction: float = 0.5         # darker than this share of the body's darkness level
+    refine_reach_px: int = 3             # refined mask stays within this of the network's mask
+    refine_min_iou: float = 0.6          # otherwise the network's mask is kept
+    merge_overlap: float = 0.5           # intersection / smaller area above this: one larva
+    mosaic_gap_px: int = 32              # leaf-grey gap between crops packed into one network input
+    mosaic_width_px: int = 1024          # canvas width (wider crops widen it)
+    min_area_px: int = 40
+    proposals: ProposalConfig = field(default_factory=ProposalConfig)
+    layout: CropLayout = field(default_factory=CropLayout)
+
+    def __post_init__(self) -> None:
+        for name in ("score_threshold", "mask_threshold", "refine_fraction", "refine_min_iou", "merge_overlap"):
+            v = getattr(self, name)
+            if not 0 < v < 1:
+                raise ValueError(f"`{name}` must be in (0, 1), got {v}")
+
+
+class OnnxRunner:
+    """Runs an exported pestloc model with ONNX Runtime on the CPU."""
+
+    def __init__(self, path: str | Path, *, threads: int | None = None) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError:  # pragma: no cover - depends on the install
+            raise InputError("the maskrcnn segmenter needs onnxruntime: pip install onnxruntime") from None
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(f"model file {path} does not exist")
+        so = ort.SessionOptions()
+        if threads:
+            so.intra_op_num_threads = int(threads)
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise InputError(f"cannot load model {path}: {str(e).splitlines()[0][:200]}") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if "pestloc_config" not in meta:
+            raise InputError(f"{path} is not a pestloc model (made by `pestloc export`)")
+        self.config = json.loads(meta["pestloc_config"])
+        self.info = json.loads(meta.get("pestloc_info", "{}"))
+        self.in_channels = int(self.config.get("in_channels", 1))
+        self.input_name = self.session.get_inputs()[0].name
+
+    def __call__(self, crop: NDArray[np.float32]):
+        boxes, scores, masks = self.session.run(None, {self.input_name: crop})
+        return boxes, scores, masks
+
+
+class MaskRcnnSegmenter:
+    """Larva instances from a Mask R-CNN on crops around dark proposals (see module doc).
+
+    Parameters
+    ----------
+    model : path, optional
+        An ONNX file written by ``pestloc export`` (default: the shipped demo model).
+    config : MaskRcnnConfig, optional
+    scale : ScaleHint, optional
+        Focal length and depth range, for the proposals' sizes in mm.
+    runner : callable, optional
+        Runs the network on one crop instead of ONNX Runtime (the torch model
+        in training and tests: `pestloc.learn.model.TorchRunner`).
+    threads : int, optional
+        ONNX Runtime intra-op threads (default: its own choice).
+    """
+
+    def __init__(self, model: str | Path | None = None, *, config: MaskRcnnConfig | None = None,
+                 scale: ScaleHint | None = None, runner: CropRunner | None = None,
+                 in_channels: int | None = None, threads: int | None = None) -> None:
+        cfg = config or MaskRcnnConfig()
+        if scale is not None:
+            from dataclasses import replace
+            cfg = replace(cfg, proposals=replace(cfg.proposals, scale=scale))
+        self.config = cfg
+        if runner is None:
+            onnx = OnnxRunner(model or DEFAULT_MODEL, threads=threads)
+            runner, in_channels = onnx, onnx.in_channels
+            self.model_info = onnx.info
+        else:
+            self.model_info = {}
+        self.runner = runner
+        self.in_channels = int(in_channels or 1)
+        self.last_stats: dict = {}
+
+    # ------------------------------------------------------------ public
+    def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
+        """Larva instances of one ``(H, W)`` grey or BGR uint8 image, as mask crops."""
+        from .nir import check_image
+
+        grey = check_image(image)
+        H, W = grey.shape
+        cfg = self.config
+        boxes = propose(grey, cfg.proposals)
+        crops = layout_crops(boxes, (W, H), cfg.layout)
+        dets = self._run_mosaic(grey, crops) if len(crops) else []
+        merged = self._merge(dets)
+        if cfg.refine:
+            merged = [self._refine(grey, d) for d in merged]
+        self.last_stats = {"proposals": int(len(boxes)), "crops": int(len(crops)),
+                           "crop_px": int(sum((c[2] - c[0]) * (c[3] - c[1]) for c in crops)),
+                           "detections": len(merged)}
+        out = []
+        for d in merged:
+            m = d["mask"]
+            if m.sum() < cfg.min_area_px:
+                continue
+            ys, xs = np.nonzero(m)
+            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+            ox, oy = d["offset"]
+            out.append(Instance(m[y0:y1, x0:x1].copy(), (int(ox + x0), int(oy + y0)), float(d["score"])))
+        return out
+
+    # ----------------------------------------------------------- helpers
+    def _run_mosaic(self, grey: NDArray[np.uint8], crops: NDArray) -> list[dict]:
+        """Pack the crops into one canvas (leaf-grey gaps), run the network once, paste per crop.
+
+        One call instead of one per crop: the network's fixed costs (RPN,
+        NMS, heads) are paid once per frame. A detection belongs to the crop
+        holding its box centre and is clipped to it.
+        """
+        cfg = self.config
+        places, canvas = _pack(grey, crops, cfg.layout.multiple_px, cfg.mosaic_gap_px, cfg.mosaic_width_px)
+        inp = np.broadcast_to(canvas.astype(np.float32), (1, self.in_channels) + canvas.shape)
+        boxes, scores, masks = self.runner(np.ascontiguousarray(inp))
+        out = []
+        for b, sc, p in zip(np.asarray(boxes), np.asarray(scores), np.asarray(masks)):
+            if sc < cfg.score_threshold:
+                continue
+            cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+            for crop, (px, py) in zip(crops, places):
+                cw, ch = int(crop[2] - crop[0]), int(crop[3] - crop[1])
+                if px <= cx < px + cw and py <= cy < py + ch:
+                    d = self._paste(np.asarray(b, np.float64) - [px, py, px, py], p, float(sc), crop, grey.shape)
+                    if d is not None:
+                        out.append(d)
+                    break
+        return out
+
+    def _paste(self, b: NDArray, p: NDArray, score: float, crop: NDArray, shape_hw) -> dict | None:
+        """A detection's mask (M x M probabilities over box `b`, crop coordinates) as an image-space mask."""
+        cfg = self.config
+        H, W = shape_hw
+        x0, y0, x1, y1 = (int(v) for v in crop)
+        cw, ch = x1 - x0, y1 - y0
+        bx0, by0 = int(np.floor(max(b[0], 0))), int(np.floor(max(b[1], 0)))
+        bx1, by1 = int(np.ceil(min(b[2], cw))), int(np.ceil(min(b[3], ch)))
+        if bx1 - bx0 < 2 or by1 - by0 < 2:
+            return None
+        # the M x M probabilities cover the float box [b0, b2] x [b1, b3]
+        M = p.shape[-1]
+        sx, sy = M / max(b[2] - b[0], 1e-3), M / max(b[3] - b[1], 1e-3)
+        A = np.array([[sx, 0, (bx0 + 0.5 - b[0]) * sx - 0.5], [0, sy, (by0 + 0.5 - b[1]) * sy - 0.5]], np.float32)
+        prob = cv2.warpAffine(p.astype(np.float32), A, (bx1 - bx0, by1 - by0),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)
+        m = prob >= cfg.mask_threshold
+        if not m.any():
+            return None
+        e = 2
+        cut = ((bx0 <= e and x0 > 0) or (by0 <= e and y0 > 0)
+               or (bx1 >= cw - e and x1 < W) or (by1 >= ch - e and y1 < H))
+        return {"mask": m, "offset": (x0 + bx0, y0 + by0), "score": score, "cut": bool(cut)}
+
+    def _merge(self, dets: list[dict]) -> list[dict]:
+        """One detection per larva: uncut before cut, then by score; overlapping ones are absorbed."""
+        order = sorted(dets, key=lambda d: (d["cut"], -d["score"]))
+        kept: list[dict] = []
+        for d in order:
+            absorbed = False
+            for k in kept:
+                inter = _overlap(k, d)
+                if inter >= self.config.merge_overlap * min(k["mask"].sum(), d["mask"].sum()):
+                    if k["cut"] and d["cut"]:
+                        _union_into(k, d)
+                    absorbed = True
+                    break
+            if not absorbed:
+                kept.append(dict(d))
+        return kept
+
+    def _refine(self, grey: NDArray[np.uint8], d: dict) -> dict:
+        """The mask re-cut on the image: darker than half the body's level, near the network's mask."""
+        cfg = self.config
+        m = d["mask"]
+        ox, oy = d["offset"]
+        H, W = grey.shape
+        r = cfg.refine_reach_px
+        pad = r + 8
+        X0, Y0 = max(ox - pad, 0), max(oy - pad, 0)
+        X1, Y1 = min(ox + m.shape[1] + pad, W), min(oy + m.shape[0] + pad, H)
+        s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), 1.0).astype(np.float32)
+        big = np.zeros(s.shape, np.uint8)
+        big[oy - Y0:oy - Y0 + m.shape[0], ox - X0:ox - X0 + m.shape[1]] = m
+        ring = cv2.dilate(big, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * pad + 1, 2 * pad + 1))) > 0
+        outside = ring & (big == 0)
+        if outside.sum() < 10 or big.sum() < 10:
+            return d
+        leaf = float(np.percentile(s[outside], 75))
+        if leaf <= 1:
+            return d
+        dark = (leaf - s) / leaf
+        level = float(np.percentile(dark[big > 0], 75))
+        if level <= 0.05:
+            return d
+        near = cv2.dilate(big, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) > 0
+        cand = ((dark >= cfg.refine_fraction * level) & near).astype(np.uint8)
+        n, lab = cv2.connectedComponents(cand, connectivity=8)
+        if n <= 1:
+            return d
+        hits = np.bincount(lab[big > 0], minlength=n)
+        hits[0] = 0
+        new = lab == int(np.argmax(hits))
+        ff = np.pad(new.astype(np.uint8), 1)
+        cv2.floodFill(ff, None, (0, 0), 2)
+        new = ff[1:-1, 1:-1] != 2
+        inter = float((new & (big > 0)).sum())
+        iou = inter / max(float((new | (big > 0)).sum()), 1.0)
+        if iou < cfg.refine_min_iou:
+            return d
+        return dict(d, mask=new, offset=(X0, Y0), refined=True)
+
+
+def _pack(grey: NDArray[np.uint8], crops: NDArray, multiple: int, gap: int, width: int):
+    """Shelf-pack crops (tallest first) into a canvas filled with the bright-leaf grey level.
+
+    Returns the top-left canvas position of each crop and the canvas, whose
+    sides are multiples of `multiple`.
+    """
+    sizes = [(int(c[2] - c[0]), int(c[3] - c[1])) for c in crops]
+    width = max(width, max(w for w, _ in sizes) + 2 * gap)
+    order = sorted(range(len(crops)), key=lambda i: -sizes[i][1])
+    places: list[tuple[int, int]] = [(0, 0)] * len(crops)
+    x, y, row_h = gap, gap, 0
+    for i in order:
+        w, h = sizes[i]
+        if x + w + gap > width:
+            x, y, row_h = gap, y + row_h + gap, 0
+        places[i] = (x, y)
+        x, row_h = x + w + gap, max(row_h, h)
+    Hc = -(-(y + row_h + gap) // multiple) * multiple
+    Wc = -(-width // multiple) * multiple
+    leaf = int(np.percentile(grey[::8, ::8], 90))
+    canvas = np.full((Hc, Wc), leaf, np.uint8)
+    for c, (px, py) in zip(crops, places):
+        x0, y0, x1, y1 = (int(v) for v in c)
+        canvas[py:py + y1 - y0, px:px + x1 - x0] = grey[y0:y1, x0:x1]
+    return places, canvas
+
+
+def _overlap(a: dict, b: dict) -> float:
+    """Pixels shared by two detections (masks with offsets)."""
+    (ax, ay), (bx, by) = a["offset"], b["offset"]
+    ah, aw = a["mask"].shape
+    bh, bw = b["mask"].shape
+    x0, y0, x1, y1 = max(ax, bx), max(ay, by), min(ax + aw, bx + bw), min(ay + ah, by + bh)
+    if x1 <= x0 or y1 <= y0:
+        return 0.0
+    return float((a["mask"][y0 - ay:y1 - ay, x0 - ax:x1 - ax] & b["mask"][y0 - by:y1 - by, x0 - bx:x1 - bx]).sum())
+
+
+def _union_into(a: dict, b: dict) -> None:
+    """Grow detection `a` to the union of both masks (two crops each saw part of one larva)."""
+    (ax, ay), (bx, by) = a["offset"], b["offset"]
+    ah, aw = a["mask"].shape
+    bh, bw = b["mask"].shape
+    x0, y0 = min(ax, bx), min(ay, by)
+    x1, y1 = max(ax + aw, bx + bw), max(ay + ah, by + bh)
+    m = np.zeros((y1 - y0, x1 - x0), bool)
+    m[ay - y0:ay - y0 + ah, ax - x0:ax - x0 + aw] |= a["mask"]
+    m[by - y0:by - y0 + bh, bx - x0:bx - x0 + bw] |= b["mask"]
+    a.update(mask=m, offset=(x0, y0), score=max(a["score"], b["score"]))

@@ -1,0 +1,107 @@
+"""The crop-based learned segmenter without a network: proposals, crop layout, mask pasting, merging."""
+
+import numpy as np
+import pytest
+
+from pestloc.errors import InputError
+from pestloc.learn.crops import CropLayout, ProposalConfig, layout_crops, pad_crop, propose
+from pestloc.segmentation import get as get_segmenter
+from pestloc.segmentation.base import ScaleHint
+from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
+
+SCALE = ScaleHint(focal_px=2500.0)
+
+
+def bar_image(x0=300, x1=460, y0=200, y1=214, shape=(480, 800)):
+    img = np.full(shape, 170, np.uint8)
+    img[y0:y1, x0:x1] = 70
+    return img
+
+
+def test_propose_finds_a_dark_bar_and_ignores_flat_leaves():
+    img = bar_image()
+    boxes = propose(img, ProposalConfig(scale=SCALE))
+    assert boxes.shape == (1, 4)
+    x0, y0, x1, y1 = boxes[0]
+    assert x0 <= 300 and y0 <= 200 and x1 >= 460 and y1 >= 214
+    assert x1 - x0 < 180 and y1 - y0 < 30
+    assert propose(np.full((480, 800), 170, np.uint8), ProposalConfig(scale=SCALE)).shape == (0, 4)
+
+
+def test_layout_covers_every_box_with_margin_and_tiles_big_ones():
+    lay = CropLayout()
+    boxes = np.array([[10, 10, 60, 30], [500, 300, 1300, 340], [20, 12, 50, 28]])
+    crops = layout_crops(boxes, (1600, 1000), lay)
+    for x0, y0, x1, y1 in boxes:
+        # each box lies inside the union of crops
+        cover = np.zeros((1000, 1600), bool)
+        for c in crops:
+            cover[c[1]:c[3], c[0]:c[2]] = True
+        assert cover[y0:y1, x0:x1].all()
+    sides = np.concatenate([crops[:, 2] - crops[:, 0], crops[:, 3] - crops[:, 1]])
+    assert sides.max() <= lay.max_side_px and (sides % lay.multiple_px == 0).all()
+    assert len(crops) >= 4                      # the 800 px long box needs several tiles
+    assert sum(1 for c in crops if c[0] < 100) == 1   # the small box inside the first crop gets none
+
+
+def test_pad_crop_pads_to_multiples():
+    img = np.arange(100 * 90, dtype=np.uint32).reshape(100, 90).astype(np.uint8)
+    p = pad_crop(img, np.array([5, 7, 75, 100]), 32)
+    assert p.shape == (96, 96)
+    assert np.array_equal(p[:93, :70], img[7:100, 5:75])
+
+
+class BarRunner:
+    """A fake network: one detection per dark connected region of its input (boxes exact, masks full)."""
+
+    def __init__(self, M=56):
+        self.M = M
+        self.calls = 0
+
+    def __call__(self, crop):
+        import cv2
+        self.calls += 1
+        n, _, st, _ = cv2.connectedComponentsWithStats((crop[0, 0] < 120).astype(np.uint8))
+        boxes = np.array([[x, y, x + w, y + h] for x, y, w, h, _ in st[1:]], np.float32).reshape(-1, 4)
+        return boxes, np.full(len(boxes), 0.9, np.float32), np.ones((len(boxes), self.M, self.M), np.float32)
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_segmenter_pastes_masks_at_the_right_place(refine):
+    img = bar_image()
+    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=refine))
+    out = seg.segment(img)
+    assert len(out) == 1
+    full = np.zeros(img.shape, bool)
+    x0, y0 = out[0].offset_xy
+    h, w = out[0].mask.shape
+    full[y0:y0 + h, x0:x0 + w] = out[0].mask
+    truth = img < 120
+    iou = (full & truth).sum() / (full | truth).sum()
+    assert iou > 0.97
+    assert seg.last_stats["crops"] == 1 and seg.runner.calls == 1
+
+
+def test_a_long_body_cut_by_two_crops_is_one_instance():
+    img = bar_image(x0=100, x1=700, y0=200, y1=214)
+    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
+    out = seg.segment(img)
+    assert seg.last_stats["crops"] >= 2 and seg.runner.calls == 1   # one mosaic, one network call
+    assert len(out) == 1
+    assert out[0].mask.sum() >= 0.97 * 600 * 14
+
+
+def test_registry_and_bad_model_files(tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(InputError, match="cannot load model"):
+        get_segmenter("maskrcnn", model=bad)
+    with pytest.raises(InputError, match="does not exist"):
+        get_segmenter("maskrcnn", model=tmp_path / "missing.onnx")
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="score_threshold"):
+        MaskRcnnConfig(score_threshold=1.5)
+    with pytest.raises(ValueError, match="margin_px"):
+        CropLayout(margin_px=200)

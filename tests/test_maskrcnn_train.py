@@ -1,0 +1,103 @@
+"""Mask R-CNN training, checkpoints and ONNX export (the ``torch`` extra, which `make test` installs)."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")  # installed by `make test`; skipping only outside the project's venv
+
+from pestloc.errors import InputError  # noqa: E402
+from pestloc.learn.data import load_coco  # noqa: E402
+from pestloc.learn.export import compare_torch_onnx, export_onnx  # noqa: E402
+from pestloc.learn.model import ModelConfig, build_model, checkpoint_dict, load_checkpoint  # noqa: E402
+from pestloc.learn.train import TrainConfig, train, validate  # noqa: E402
+from pestloc.synthetic import PRESETS  # noqa: E402
+from pestloc.synthetic.dataset import write_dataset  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def overfit(tmp_path_factory):
+    """Two small generated images with one larva each, and a model trained on them without augmentation."""
+    root = tmp_path_factory.mktemp("overfit")
+    write_dataset(root / "data", n_scenes=2, seed=11, config=PRESETS["easy"], roi=(1200, 800, 512, 384),
+                  n_larvae=1, progress=False, right=False)
+    ds = load_coco(root / "data" / "coco_left.json")
+    assert ds.n_instances >= 2
+    cfg = TrainConfig(epochs=200, batch_size=2, optimizer="adamw", lr=2e-3, warmup_iters=10, max_iters=100,
+                      augment=False, threads=2, seed=0)
+    summary = train(ds, None, root / "run", model_cfg=ModelConfig(), train_cfg=cfg, progress=False, log=lambda s: None)
+    return ds, root, summary
+
+
+def test_overfits_two_images(overfit):
+    ds, root, summary = overfit
+    assert summary["iterations"] == 100 and (root / "run" / "train_log.jsonl").is_file()
+    model, cfg, ck = load_checkpoint(root / "run" / "last.pt")
+    assert ck["iteration"] == 100
+    model.eval()
+    m = validate(model, cfg, ds)
+    assert m["recall"] == 1.0
+    assert m["mean_iou"] >= 0.8, m
+
+
+def test_export_matches_torch(overfit):
+    ds, root, _ = overfit
+    onnx_path = export_onnx(root / "run" / "last.pt", root / "m.onnx")
+    assert onnx_path.stat().st_size < 30e6
+    imgs = [s.load_image() for s in ds.samples]
+    r = compare_torch_onnx(root / "run" / "last.pt", onnx_path, imgs)
+    assert r["torch_detections"] == r["onnx_detections"] >= 2
+    assert r["min_iou"] >= 0.99, r
+
+
+def test_resume_continues_from_the_checkpoint(overfit):
+    ds, root, _ = overfit
+    cfg = TrainConfig(epochs=200, batch_size=2, optimizer="adamw", lr=2e-3, warmup_iters=10, max_iters=104,
+                      augment=False, threads=2)
+    s = train(ds, None, root / "run", train_cfg=cfg, resume=root / "run" / "last.pt", progress=False,
+              log=lambda s: None)
+    assert s["iterations"] == 104
+    assert load_checkpoint(root / "run" / "last.pt")[2]["iteration"] == 104
+
+
+def test_corrupt_and_mismatched_checkpoints(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00garbage")
+    with pytest.raises(InputError, match="cannot read model file"):
+        load_checkpoint(bad)
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(InputError, match="not a pestloc Mask R-CNN checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    small = ModelConfig(fpn_channels=32)
+    ck = checkpoint_dict(build_model(small), ModelConfig())  # weights of one shape, config of another
+    torch.save(ck, tmp_path / "mismatch.pt")
+    with pytest.raises(InputError, match="do not fit"):
+        load_checkpoint(tmp_path / "mismatch.pt")
+    with pytest.raises(InputError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_reference_configuration_builds():
+    cfg = ModelConfig.reference()
+    m = build_model(cfg, trainable_backbone_layers=3)
+    assert cfg.anchor_sizes == (32, 64, 128, 256, 512) and cfg.aspect_ratios == (0.5, 1.0, 2.0)
+    frozen = [n for n, p in m.backbone.body.named_parameters() if not p.requires_grad]
+    assert any(n.startswith("layer1") for n in frozen) and not any(n.startswith("layer4") for n in frozen)
+    m.eval()
+    with torch.no_grad():
+        out = m([torch.rand(3, 128, 160)])
+    assert set(out[0]) >= {"boxes", "scores", "masks"}
+
+
+def test_cli_train_errors(tmp_path, capsys):
+    from pestloc.cli import main
+
+    assert main(["train", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "o"), "--backbone", "vgg"]) == 2
+    assert "--backbone" in capsys.readouterr().err
+
+
+def test_lite_model_is_small():
+    n = sum(p.numel() for p in build_model(ModelConfig()).parameters())
+    assert n * 4 < 30e6
+    assert np.isclose(ModelConfig.from_dict(ModelConfig().to_dict()).image_std, 0.25)
