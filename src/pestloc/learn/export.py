@@ -38,7 +38,9 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, opset: int = 17, inf
                           dynamic_axes={"image": {2: "height", 3: "width"}, "boxes": {0: "n"},
                                         "scores": {0: "n"}, "masks": {0: "n"}})
     m = onnx.load(str(out))
+    last_val = (ck.get("history") or [{}])[-1].get("val") or {}
     summary = {"iteration": ck.get("iteration"), "best_ap50": ck.get("best_ap50"),
+               "score_threshold": last_val.get("score_threshold"),
                "train": ck.get("train"), "history": ck.get("history", [])[-1:], **(info or {})}
     for key, value in (("pestloc_config", cfg.to_dict()), ("pestloc_info", summary)):
         prop = m.metadata_props.add()

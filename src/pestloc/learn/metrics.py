@@ -25,7 +25,7 @@ def instance_rle(inst: Instance, shape_hw: tuple[int, int]) -> dict:
 
 
 def coco_mask_metrics(dataset: CocoDataset, detections: list[list[Instance]], *,
-                      iou_threshold: float = 0.5) -> dict:
+                      iou_threshold: float = 0.5, ap: bool = True) -> dict:
     """COCO mask AP (0.50:0.95), AP50, AP75 with pycocotools, and detection P/R/F1 at `iou_threshold`.
 
     Parameters
@@ -74,7 +74,7 @@ def coco_mask_metrics(dataset: CocoDataset, detections: list[list[Instance]], *,
            "mean_iou": float(np.mean(ious)) if ious else None}
     p, r = out["precision"], out["recall"]
     out["F1"] = 2 * p * r / (p + r) if p and r else 0.0
-    if not gts:
+    if not gts or not ap:
         return {**out, "AP": None, "AP50": None, "AP75": None}
     if not dts:
         return {**out, "AP": 0.0, "AP50": 0.0, "AP75": 0.0}

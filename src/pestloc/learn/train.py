@@ -161,15 +161,35 @@ def load_initial_weights(model, path: str | Path) -> dict:
     return {"loaded": len(fit), "skipped": len(sd) - len(fit), "model_tensors": len(own)}
 
 
-def validate(model, cfg: ModelConfig, dataset: CocoDataset, *, max_images: int = 0, **segmenter_kw) -> dict:
-    """COCO mask AP/AP50/AP75 and P/R/F1 at IoU 0.5 of the whole crop-based inference path."""
-    from ..segmentation.maskrcnn import MaskRcnnSegmenter
+def validate(model, cfg: ModelConfig, dataset: CocoDataset, *, max_images: int = 0,
+             thresholds: tuple[float, ...] = (0.3, 0.4, 0.5, 0.6, 0.7), **segmenter_kw) -> dict:
+    """COCO mask AP/AP50/AP75 and P/R/F1 at IoU 0.5 of the whole crop-based inference path.
+
+    AP is computed over every detection scoring >= 0.05 (COCO practice);
+    precision, recall and F1 at each score threshold in `thresholds`
+    (``by_threshold``); the top-level ``F1`` is the best of them, and
+    ``score_threshold`` the threshold that gives it.
+    """
+    from dataclasses import replace
+
+    from ..segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
     from .metrics import coco_mask_metrics
 
-    seg = MaskRcnnSegmenter(runner=TorchRunner(model, cfg), in_channels=cfg.in_channels, **segmenter_kw)
+    low = replace(cfg, export_score_threshold=min(cfg.export_score_threshold, 0.05))
+    seg = MaskRcnnSegmenter(runner=TorchRunner(model, low), in_channels=cfg.in_channels,
+                            config=MaskRcnnConfig(score_threshold=0.05), **segmenter_kw)
     ds = dataset if not max_images or len(dataset) <= max_images else dataset.subset(range(max_images))
     dets = [seg.segment(s.load_image()) for s in ds.samples]
-    return coco_mask_metrics(ds, dets)
+    out = coco_mask_metrics(ds, dets)
+    by = {}
+    for t in thresholds:
+        r = coco_mask_metrics(ds, [[d for d in ds_ if d.score >= t] for ds_ in dets], ap=False)
+        by[f"{t:.2f}"] = {k: r[k] for k in ("precision", "recall", "F1", "tp", "fp", "fn", "mean_iou")}
+    best = max(by, key=lambda k: by[k]["F1"])
+    out.update({k: by[best][k] for k in ("precision", "recall", "F1", "tp", "fp", "fn", "mean_iou")})
+    out["score_threshold"] = float(best)
+    out["by_threshold"] = by
+    return out
 
 
 def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Path, *,

@@ -49,6 +49,7 @@ class MaskRcnnConfig:
     refine_reach_px: int = 3             # refined mask stays within this of the network's mask
     refine_min_iou: float = 0.6          # otherwise the network's mask is kept
     merge_overlap: float = 0.5           # intersection / smaller area above this: one larva
+    mosaic: bool = True                  # one network call per frame (False: one per crop)
     mosaic_gap_px: int = 32              # leaf-grey gap between crops packed into one network input
     mosaic_width_px: int = 1024          # canvas width (wider crops widen it)
     min_area_px: int = 40
@@ -102,6 +103,8 @@ class MaskRcnnSegmenter:
     model : path, optional
         An ONNX file written by ``pestloc export`` (default: the shipped demo model).
     config : MaskRcnnConfig, optional
+        Default: `MaskRcnnConfig` with the score threshold stored in the model
+        (the one that gave the best F1 on its validation set).
     scale : ScaleHint, optional
         Focal length and depth range, for the proposals' sizes in mm.
     runner : callable, optional
@@ -114,17 +117,21 @@ class MaskRcnnSegmenter:
     def __init__(self, model: str | Path | None = None, *, config: MaskRcnnConfig | None = None,
                  scale: ScaleHint | None = None, runner: CropRunner | None = None,
                  in_channels: int | None = None, threads: int | None = None) -> None:
-        cfg = config or MaskRcnnConfig()
-        if scale is not None:
-            from dataclasses import replace
-            cfg = replace(cfg, proposals=replace(cfg.proposals, scale=scale))
-        self.config = cfg
+        from dataclasses import replace
+
         if runner is None:
             onnx = OnnxRunner(model or DEFAULT_MODEL, threads=threads)
             runner, in_channels = onnx, onnx.in_channels
             self.model_info = onnx.info
         else:
             self.model_info = {}
+        cfg = config
+        if cfg is None:  # the operating threshold chosen on the model's validation set
+            thr = self.model_info.get("score_threshold")
+            cfg = MaskRcnnConfig(score_threshold=float(thr)) if thr else MaskRcnnConfig()
+        if scale is not None:
+            cfg = replace(cfg, proposals=replace(cfg.proposals, scale=scale))
+        self.config = cfg
         self.runner = runner
         self.in_channels = int(in_channels or 1)
         self.last_stats: dict = {}
@@ -139,7 +146,12 @@ class MaskRcnnSegmenter:
         cfg = self.config
         boxes = propose(grey, cfg.proposals)
         crops = layout_crops(boxes, (W, H), cfg.layout)
-        dets = self._run_mosaic(grey, crops) if len(crops) else []
+        if not len(crops):
+            dets = []
+        elif cfg.mosaic:
+            dets = self._run_mosaic(grey, crops)
+        else:
+            dets = [d for c in crops for d in self._run_mosaic(grey, c[None])]
         merged = self._merge(dets)
         if cfg.refine:
             merged = [self._refine(grey, d) for d in merged]
