@@ -28,7 +28,9 @@ def _errors(scenes, locator):
             g = gts[int(np.bincount(ids[ids > 0]).argmax())]
             if g["flags"]:
                 continue
-            assert t.xyz_mm is not None, t.flags
+            if t.xyz_mm is None:                       # the pipeline's own verdict: counted by the caller
+                assert "low_match" in t.flags, t.flags
+                continue
             errs.append(np.asarray(t.xyz_mm) - g["strike_point_mm"])
             img.append((np.asarray(t.left_px) - g["left_px"]) / g["body_width_px"])
     return np.array(errs), np.array(img)
@@ -49,10 +51,12 @@ def test_accuracy_with_true_masks(scenes, locator):
     errs, img = _errors(scenes, locator)
     assert len(errs) >= 10
     mean = np.abs(errs).mean(axis=0)
-    # measured on these 8 scenes (13 unflagged larvae): 0.08 / 0.10 / 0.28 mm (X / Y / Z)
+    # measured on these 8 scenes (13 unflagged larvae, 12 located, 1 low_match: its right view
+    # matches only half of the body): 0.04 / 0.09 / 0.17 mm (X / Y / Z), max 3D 0.53 mm
     assert mean[0] <= 0.15 and mean[1] <= 0.15
-    assert mean[2] <= 0.35
-    assert np.abs(img).mean(axis=0).max() <= 0.06      # strike point in the image / body width (0.017 / 0.048)
+    assert mean[2] <= 0.25
+    assert np.linalg.norm(errs, axis=1).max() <= 1.0
+    assert np.abs(img).mean(axis=0).max() <= 0.06      # strike point in the image / body width (0.014 / 0.037)
     assert np.abs(img).max() <= 0.30
 
 

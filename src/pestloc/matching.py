@@ -14,6 +14,7 @@ Method and formulas: ``docs/matching.md``.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Literal, Sequence
 
@@ -543,30 +544,35 @@ def match_points(left_rect, right_rect, points_xy, *, disparity_range_px, window
     mode = 2 - mode
     disp = np.full(n, np.nan)
     sharp = np.full(n, np.nan)
-    for i, (x, y) in enumerate(pts):
-        if not (np.isfinite(x) and np.isfinite(y) and -0.5 <= x < W - 0.5 and -0.5 <= y < H - 0.5):
+    lr_flag = bool(cfg.lr_check)
+    for i, (x, y) in enumerate(pts.tolist()):
+        if not (math.isfinite(x) and math.isfinite(y) and -0.5 <= x < W - 0.5 and -0.5 <= y < H - 0.5):
             reason[i] = "out_of_image"
             continue
-        xi, yi = int(np.rint(x)), int(np.rint(y))
+        xi, yi = int(round(x)), int(round(y))
         if xi - hw < 0 or xi + hw >= W or yi - hh < 0 or yi + hh >= H:
             reason[i] = "near_border"
             continue
         masked = masks[i] is not None
-        M = masks[i].astype(np.float32) if masked else ones
-        npix[i] = float(np.count_nonzero(masks[i])) if masked else float(w * h)
+        if masked:
+            M = masks[i].astype(np.float32)
+            npix[i] = float(np.count_nonzero(masks[i]))
+        else:
+            M = ones
+            npix[i] = float(w * h)
         if npix[i] < 3:
             reason[i] = "low_texture"
             texture[i] = 0.0
             continue
-        dmin, dmax = ranges[i]
-        lo_r, hi_r = int(np.floor(dmin)) - _MARGIN_PX, int(np.ceil(dmax)) + _MARGIN_PX
+        dmin, dmax = ranges[i].tolist()
+        lo_r, hi_r = math.floor(dmin) - _MARGIN_PX, math.ceil(dmax) + _MARGIN_PX
         dlo, dhi = max(lo_r, xi - (W - 1 - hw)), min(hi_r, xi - hw)
         if dhi - dlo < 2:
             reason[i] = "near_border"
             continue
         olo, ohi = max(-rs, hh - yi), min(rs, H - 1 - hh - yi)
         d0, o_best, best, s2, row_frac, lr, tex, edge, sub, peak, curv = _match_one(
-            L, R, xi, yi, hw, hh, M, masked, method, dlo, dhi, olo, ohi, mode, cfg.lr_check,
+            L, R, xi, yi, hw, hh, M, masked, method, dlo, dhi, olo, ohi, mode, lr_flag,
             _KERNEL, samples[i])
         disp[i] = d0 + sub
         score[i] = peak

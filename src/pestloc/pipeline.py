@@ -64,6 +64,10 @@ class LocatorConfig:
     along_weight: float = 1.0               # share of the along-body estimate in the strike point's disparity
     core_along_body: bool = True           # core match on the derivative along the body (drops lobes across it)
     core_depth_bias: float = 0.0            # core matches sit this many radii below the top surface
+    along_min_score: float = 0.5            # min ZNCC of the along-body (derivative) matches
+    whole_blend: bool = True                # blend the whole-mask match in by sin^2 of the body's angle to the rows
+    min_matched_fraction: float = 0.5       # fewer matched path samples than this share: low_match
+    max_refine_shift: float = 0.35          # 3D midpoint farther than this many body widths from the 2D one: keep 2D
     min_window_px: int = 15
     max_window_px: int = 81
     refine_3d: bool = True
@@ -256,10 +260,13 @@ class Locator:
             pts.extend(path[idx])
         pts = np.asarray(pts, float)
         pts_rect = rig.rectify_points(pts, "left")
+        # one rectified crop of each image serves every pass of this target (leaf probes included)
+        extra = tgt.body_width_px * 0.5 + win * 0.5 + 4 if cfg.hole_check else 0.0
+        roi = self.matcher.roi(grey_l, grey_r, pts_rect, win, row_search_px=cfg.row_search_px, extra_px=extra)
         timings["rectify"] += _ms(t)
 
         t = time.perf_counter()
-        res, d, valid, sig, is_core = self._match_samples(tgt, grey_l, grey_r, pts_rect, win)
+        res, d, valid, sig, is_core = self._match_samples(tgt, grey_l, grey_r, pts_rect, win, roi)
         timings["match"] += _ms(t)
 
         t = time.perf_counter()
@@ -278,8 +285,21 @@ class Locator:
             k0 = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
             s_all = np.concatenate([[s_path[k0]], s_path[idx]])
             fit = _fit_profile(s_all[valid], d[valid], sig[valid])
+            if valid.mean() < cfg.min_matched_fraction:
+                # most of the body finds no match in the right view (hidden there, or mismatched):
+                # the profile would be an extrapolation from a piece of the body
+                tgt.flags.append("low_match")
+                tgt.left_px = np.asarray(p2d, float)
+                timings["triangulate"] += _ms(t)
+                return
         if fit is not None:
             p_strike, d_strike, sig_d, length_mm, tangent, s_mid = self._refine_3d(path, s_path, fit)
+            if np.hypot(*(p_strike - p2d)) > cfg.max_refine_shift * tgt.body_width_px:
+                # a leaf slope moves the 3D midpoint by a fraction of the body width; more than that
+                # means a broken disparity profile (part of the body mismatched): keep the 2D point
+                s_mid = float(s_all[0])
+                dm, sm = fit(np.array([s_mid]))
+                p_strike, d_strike, sig_d, length_mm, tangent = p2d, float(dm[0]), float(sm[0]), None, None
             if not self._plausible_length(length_mm, s_path[-1], d_strike):
                 fit = None  # the disparity profile is broken: keep the strike point's own match
                 p_strike, d_strike, sig_d, length_mm, tangent = p2d, float(d[0]), float(sig[0]), None, None
@@ -287,7 +307,7 @@ class Locator:
             if cfg.core_along_body:
                 t_m = time.perf_counter()
                 d_strike, sig_d = self._depth_along_body(tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid,
-                                                         d_strike, sig_d)
+                                                         d_strike, sig_d, roi, fit)
                 dt = time.perf_counter() - t_m
                 timings["match"] += 1e3 * dt
                 t += dt  # not counted again under "triangulate"
@@ -327,7 +347,7 @@ class Locator:
         if self.robot_from_camera is not None:
             tgt.xyz_robot_mm = self.robot_from_camera[:3, :3] @ X + self.robot_from_camera[:3, 3]
         if cfg.hole_check:
-            self._hole_check(tgt, grey_l, grey_r, p_strike, path, d_strike, win)
+            self._hole_check(tgt, grey_l, grey_r, p_strike, path, d_strike, win, roi)
         z0, z1 = cfg.depth_range_mm
         if not (z0 <= Xr[2] <= z1) and "outside_depth_range" not in tgt.flags:
             tgt.flags.append("outside_depth_range")
@@ -337,7 +357,7 @@ class Locator:
         tgt.fire = fire_decision(tgt, cfg)
         timings["triangulate"] += _ms(t)
 
-    def _match_samples(self, tgt, grey_l, grey_r, pts_rect, win):
+    def _match_samples(self, tgt, grey_l, grey_r, pts_rect, win, roi=None):
         """Match the strike point and the path samples.
 
         First with the body's core as template (the dorsal texture, which
@@ -349,19 +369,33 @@ class Locator:
         inst = tgt.instance if cfg.mask_template else None
         n = len(pts_rect)
         is_core = np.zeros(n, bool)
-        res = None
+        res = res2 = None
         if cfg.core_fraction > 0 and inst is not None:
             erode = max(1, int(round(cfg.core_fraction * tgt.body_width_px / 2)))
-            res = self.match_rect(grey_l, grey_r, pts_rect, win, row_search_px=cfg.row_search_px,
-                                  instance=inst, erode_px=erode)
+            res = self._match_rows(grey_l, grey_r, pts_rect, win, instance=inst, erode_px=erode, roi=roi)
             is_core = np.asarray(res.valid, bool).copy()
         if res is None or not is_core.all():
-            res2 = self.match_rect(grey_l, grey_r, pts_rect, win, row_search_px=cfg.row_search_px, instance=inst)
+            res2 = self._match_rows(grey_l, grey_r, pts_rect, win, instance=inst, roi=roi)
             res = res2 if res is None else _merge(res, res2, ~is_core)
         d = np.asarray(res.disparity_px, float).copy()
         valid = np.asarray(res.valid, bool)
         sig = np.where(np.isfinite(res.sigma_px), res.sigma_px, 0.5)
+        self._whole = res2  # the whole-mask matches, reused by _depth_along_body
         return res, d, valid, sig, is_core
+
+    def _match_rows(self, grey_l, grey_r, pts_rect, win, **kw):
+        """Match the points; only the first (the strike point) also searches the rows around its own.
+
+        The row search is the calibration-health check (``calibration_drift``,
+        one offset per target); searching 3 rows for every path sample
+        would triple the work of the pass.
+        """
+        rs = self.config.row_search_px
+        if rs <= 0 or len(pts_rect) < 2:
+            return self.match_rect(grey_l, grey_r, pts_rect, win, row_search_px=rs, **kw)
+        a = self.match_rect(grey_l, grey_r, pts_rect[:1], win, row_search_px=rs, **kw)
+        b = self.match_rect(grey_l, grey_r, pts_rect[1:], win, row_search_px=0, **kw)
+        return _concat(a, b)
 
     def _to_centreline(self, pts_rect, d, r_px, is_core):
         """Disparities of the centreline behind each sample.
@@ -419,37 +453,82 @@ class Locator:
         projected = length_px * z / self.rig.calibration.left.fx
         return 0.8 * projected <= length_mm <= 2.0 * projected
 
-    def _depth_along_body(self, tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid, d_ref, sig_ref):
-        """The strike point's centreline disparity from the body's texture along its length.
+    def _depth_along_body(self, tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid, d_ref, sig_ref, roi=None,
+                          fit_ref=None):
+        """The strike point's centreline disparity from two complementary matches, weighted by orientation.
 
-        The core is matched again on the image derivative along the body's
-        axis. A specular lobe on the cuticle runs along the body and moves
-        across it between the two views (a convex mirror's image lies about
-        r/2 behind the surface), which pulls a plain core match away from
-        the camera in proportion to the radius; the derivative along the
-        body removes the lobe and the cross-body shading and keeps the
-        segment bands. Falls back to ``d_ref`` when too few samples match or
-        the result disagrees with it by more than a pixel.
+        * The core matched on the image derivative along the body's axis: a
+          specular lobe on the cuticle runs along the body and moves across
+          it between the two views (a convex mirror's image lies about r/2
+          behind the surface), which pulls a plain core match away from the
+          camera; the derivative along the body removes the lobe and the
+          cross-body shading and keeps the segment bands. The bands run
+          across the body, so their disparity information (along the rows)
+          scales with ``cos^2`` of the body's angle to the epipolar lines: a
+          body across the rows shows bands parallel to them (aperture
+          problem).
+        * The whole mask (plus margin): its lateral silhouette edges lie at
+          the centreline's depth (the occluding contour of a tube seen side
+          on) and carry the information that the bands lack, ``sin^2`` of
+          the angle; a body along the rows shows only its rounded tips,
+          which sit closer to the camera than the centreline.
+
+        Each is fitted along the body's interior (the two tip samples are
+        left out; samples more than 1 px from the plain core profile
+        ``fit_ref`` are mismatches and dropped too) and read at ``s_mid``; the two are blended with weights
+        ``cos^2`` and ``sin^2`` (see docs/pipeline.md). Falls back to
+        ``d_ref`` when neither has 3 samples or both disagree with it by
+        more than a pixel.
         """
         cfg, rig = self.config, self.rig
         path = tgt.path_xy
         ends = rig.rectify_points(path[[0, -1]], "left")
+        t = ends[1] - ends[0]
+        n2 = float(t @ t)
+        c2 = float(t[1 if rig.vertical else 0] ** 2 / n2) if n2 > 0 else 1.0
         erode = max(1, int(round(cfg.core_fraction * tgt.body_width_px / 2)))
+        inner = np.ones(len(pts_rect), bool)
+        if len(pts_rect) > 4:
+            inner[1] = inner[-1] = False                # the tips (path ends) are caps, not the tube
+        est = []
         res = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, erode_px=erode,
-                              along_dir_xy=ends[1] - ends[0])
-        ok = np.asarray(res.valid, bool)
-        if ok.sum() < 3:
+                              along_dir_xy=t, roi=roi, min_score=cfg.along_min_score)
+        ok = np.asarray(res.valid, bool) & inner
+        if ok.sum() >= 3:
+            d = self._to_centreline(pts_rect, np.asarray(res.disparity_px, float), tgt.body_width_px / 2.0, ok)
+            est.append((c2, d, res, ok))
+        if c2 < 0.95 and cfg.whole_blend:              # a weight under 0.05 is not worth a pass
+            whole = getattr(self, "_whole", None)
+            if whole is None or len(whole.valid) != len(pts_rect):
+                whole = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, roi=roi)
+            okw = np.asarray(whole.valid, bool) & inner
+            if okw.sum() >= 3:
+                est.append((1.0 - c2, np.asarray(whole.disparity_px, float), whole, okw))
+        ref = fit_ref(s_all)[0] if fit_ref is not None else None
+        vals = []
+        for wgt, d, r, ok in est:
+            if ref is not None:                         # samples more than 1 px off the core profile: mismatches
+                ok = ok & (np.abs(d - ref) <= 1.0)
+                if ok.sum() < 3:
+                    continue
+            if not (s_all[ok].min() < s_mid < s_all[ok].max()):
+                continue                                # matches on one side only: no extrapolation
+            sig = np.where(np.isfinite(r.sigma_px), r.sigma_px, 0.5)
+            fit = _fit_profile(s_all[ok], d[ok], sig[ok], max_degree=1)
+            if fit is None:
+                continue
+            dm, sm = fit(np.array([s_mid]))
+            if abs(dm[0] - d_ref) <= 1.0:
+                vals.append((wgt, float(dm[0]), float(sm[0])))
+        if not vals:
             return d_ref, sig_ref
-        d = self._to_centreline(pts_rect, np.asarray(res.disparity_px, float), tgt.body_width_px / 2.0, ok)
-        sig = np.where(np.isfinite(res.sigma_px), res.sigma_px, 0.5)
-        fit = _fit_profile(s_all[ok], d[ok], sig[ok])
-        if fit is None:
+        wsum = sum(v[0] for v in vals)
+        if wsum <= 0:
             return d_ref, sig_ref
-        d_mid, sd_mid = fit(np.array([s_mid]))
-        if not abs(d_mid[0] - d_ref) <= 1.0:
-            return d_ref, sig_ref
+        d_mid = sum(w * v for w, v, _ in vals) / wsum
+        sd_mid = float(np.sqrt(sum((w * s) ** 2 for w, _, s in vals))) / wsum
         a = cfg.along_weight
-        return float(a * d_mid[0] + (1 - a) * d_ref), float(np.hypot(a * sd_mid[0], (1 - a) * sig_ref))
+        return float(a * d_mid + (1 - a) * d_ref), float(np.hypot(a * sd_mid, (1 - a) * sig_ref))
 
     def _tangent_3d(self, path, p2d, d) -> NDArray | None:
         if path is None or len(path) < 3:
@@ -462,7 +541,7 @@ class Locator:
         n = np.linalg.norm(t)
         return t / n if n > 0 and np.isfinite(n) else None
 
-    def _hole_check(self, tgt, grey_l, grey_r, p2d, path, d_strike, win) -> None:
+    def _hole_check(self, tgt, grey_l, grey_r, p2d, path, d_strike, win, roi=None) -> None:
         if path is None or len(path) < 3:
             return
         k = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
@@ -480,7 +559,7 @@ class Locator:
         if len(probes) == 0:
             return
         pr = self.rig.rectify_points(probes, "left")
-        res = self.match_rect(grey_l, grey_r, pr, win)
+        res = self.match_rect(grey_l, grey_r, pr, win, roi=roi)
         ok = np.asarray(res.valid, bool)
         if ok.sum() == 0:
             return
@@ -514,6 +593,13 @@ class Locator:
         return to_result_dict(det, left_image=left_image, right_image=right_image, include_masks=include_masks)
 
 
+def _concat(a, b):
+    """Two MatchResults one after the other."""
+    from dataclasses import fields
+    return type(a)(**{f.name: np.concatenate([np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name))])
+                      for f in fields(a)})
+
+
 def _merge(a, b, take_b):
     """Per-point choice between two MatchResults (``take_b``: from ``b``)."""
     from dataclasses import fields
@@ -529,9 +615,10 @@ def _fit_profile(s, d, sigma, *, max_degree: int = 2):
     """Weighted polynomial fit of disparity along the arc length, with one outlier pass.
 
     Returns ``f(s) -> (d, sigma_d)`` or None when fewer than 3 samples.
-    The degree is at most 2 and at most ``n - 2``; ``sigma_d`` comes from
-    the fit's covariance, scaled up by the residuals when they exceed the
-    per-sample sigmas.
+    The degree is at most ``max_degree`` and at most ``n - 2``; ``sigma_d``
+    comes from the fit's covariance, scaled up by the residuals when they
+    exceed the per-sample sigmas. (Normal equations of at most 3 unknowns,
+    solved directly: this runs several times per target.)
     """
     s, d, sigma = (np.asarray(v, float) for v in (s, d, sigma))
     ok = np.isfinite(d) & np.isfinite(s)
@@ -540,24 +627,27 @@ def _fit_profile(s, d, sigma, *, max_degree: int = 2):
         return None
     scale = max(float(np.ptp(s)), 1.0)
     centre = float(np.mean(s))
-    for _ in range(2):
+
+    def solve(s, d, sigma):
         deg = int(min(max_degree, len(s) - 2))
         A = np.vander((s - centre) / scale, deg + 1)
-        w = 1.0 / sigma
-        coef, *_ = np.linalg.lstsq(A * w[:, None], d * w, rcond=None)
-        resid = d - A @ coef
+        W = 1.0 / sigma ** 2
+        N = (A * W[:, None]).T @ A
+        try:
+            cov = np.linalg.inv(N)
+        except np.linalg.LinAlgError:
+            cov = np.linalg.pinv(N)
+        coef = cov @ ((A * W[:, None]).T @ d)
+        return deg, A, W, cov, coef, d - A @ coef
+
+    for _ in range(2):
+        deg, A, W, cov, coef, resid = solve(s, d, sigma)
         mad = 1.4826 * float(np.median(np.abs(resid))) + 1e-6
         bad = np.abs(resid) > max(4 * mad, 3 * np.median(sigma))
         if not bad.any() or len(s) - bad.sum() < 3:
             break
         s, d, sigma = s[~bad], d[~bad], sigma[~bad]
-    deg = int(min(max_degree, len(s) - 2))
-    A = np.vander((s - centre) / scale, deg + 1)
-    w = 1.0 / sigma
-    coef, *_ = np.linalg.lstsq(A * w[:, None], d * w, rcond=None)
-    resid = d - A @ coef
-    W = 1.0 / sigma ** 2
-    cov = np.linalg.pinv((A * W[:, None]).T @ A)
+    deg, A, W, cov, coef, resid = solve(s, d, sigma)
     dof = len(s) - deg - 1
     chi2 = float(np.sum(resid ** 2 * W)) / dof if dof > 0 else 1.0
     cov = cov * max(chi2, 1.0)

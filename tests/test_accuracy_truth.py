@@ -1,0 +1,129 @@
+"""3D accuracy on generated scenes with the true masks (issue #5), CI-sized.
+
+The full measurement (>= 300 unflagged larvae, seeds 3000-3199) is
+``benchmarks/accuracy_truth.py``; these tests run its CI seed set (4000-4009)
+with the same scene settings, and a pixel-locking check on a baseline sweep.
+"""
+
+import numpy as np
+import pytest
+
+from pestloc.pipeline import Locator
+from pestloc.rectification import StereoRig
+from pestloc.segmentation.base import instances_from_labels
+from pestloc.synthetic import PRESETS, default_calibration, make_scene
+
+ROI = (800, 500, 1400, 1000)          # as benchmarks/accuracy_truth.py
+CI_SEEDS = range(4000, 4010)
+BANDS = ((0.75, 1.25), (1.25, 1.75), (1.75, 2.25))
+
+
+def _gt_of(t, labels, gts):
+    x0, y0 = t.instance.offset_xy
+    h, w = t.instance.mask.shape
+    ids = labels[y0:y0 + h, x0:x0 + w][t.instance.mask]
+    ids = ids[ids > 0]
+    return gts.get(int(np.bincount(ids).argmax())) if ids.size else None
+
+
+@pytest.fixture(scope="module")
+def records():
+    calib = default_calibration(rng=0)
+    loc = None
+    rows = []
+    for seed in CI_SEEDS:
+        s = make_scene(PRESETS["default"], calib=calib, roi=ROI, rng=seed, n_larvae=3)
+        if loc is None:
+            loc = Locator(StereoRig.from_calibration(s.calib), segmenter="nir")
+        det = loc.locate(s.left, s.right, instances=instances_from_labels(s.left_instances))
+        gts = {g["id"]: g for g in s.gt["larvae"]}
+        for t in det.targets:
+            g = _gt_of(t, s.left_instances, gts)
+            if g is None or g["flags"]:
+                continue
+            if t.xyz_mm is None:                       # not located (low_match): at most one, see below
+                rows.append(dict(err=None, flags=list(t.flags)))
+                continue
+            rows.append(dict(err=np.asarray(t.xyz_mm) - g["strike_point_mm"], sigma=np.asarray(t.sigma_mm),
+                             radius=g["radius_mm"],
+                             img=(np.asarray(t.left_px) - g["left_px"]) / g["body_width_px"]))
+    missed = [r for r in rows if r["err"] is None]
+    assert len(missed) <= 1, missed
+    return [r for r in rows if r["err"] is not None]
+
+
+def test_3d_error_with_true_masks(records):
+    E = np.array([r["err"] for r in records])
+    assert len(E) >= 18
+    mean = np.abs(E).mean(axis=0)
+    # measured on these 10 scenes (19 larvae): 0.079 / 0.058 / 0.222 mm, max 3D 0.71 mm
+    assert mean[0] <= 0.15 and mean[1] <= 0.15
+    assert mean[2] <= 0.25
+    assert np.linalg.norm(E, axis=1).max() <= 1.0
+
+
+def test_predicted_sigma_matches_spread(records):
+    E = np.array([r["err"] for r in records])
+    S = np.array([r["sigma"] for r in records])
+    ratio = np.sqrt(np.mean((E / S) ** 2, axis=0))      # RMS of the normalised errors, per axis
+    assert np.all(ratio <= 1.5) and np.all(ratio >= 1 / 1.5), ratio
+
+
+def test_z_bias_flat_across_radius(records):
+    E = np.array([r["err"] for r in records])
+    rad = np.array([r["radius"] for r in records])
+    # goal (issue #5, >= 300 larvae, benchmarks/accuracy_truth.py): within 0.1 mm per band; here only
+    # 5-7 larvae per band (standard error about 0.13 mm): measured +0.24 / +0.03 / -0.13 mm
+    for lo, hi in BANDS:
+        m = (rad >= lo) & (rad <= hi + 1e-9)
+        assert m.sum() >= 4
+        assert abs(E[m, 2].mean()) <= 0.3, (lo, hi, E[m, 2].mean())
+
+
+def test_refined_strike_point_over_body_width(records):
+    img = np.abs(np.array([r["img"] for r in records]))
+    # measured: mean 0.023 / 0.021, max 0.080 / 0.079 (x / y)
+    assert img.mean(axis=0).max() <= 0.05
+    assert img.max() <= 0.15
+
+
+def _sweep(seed, n_steps=10, step_mm=0.02):
+    """One larva rendered with baselines 49.5 + k * step_mm: the true disparity sweeps about 1 px.
+
+    Returns (true disparity, estimated - true) per step, or None if the larva is flagged.
+    """
+    out = []
+    for k in range(n_steps):
+        c = default_calibration(rng=0, baseline_mm=49.5 + k * step_mm)
+        s = make_scene(PRESETS["default"], calib=c, roi=(1216, 784, 640, 480), rng=seed, n_larvae=1)
+        g = s.gt["larvae"][0]
+        assert not g["flags"]
+        rig = StereoRig.from_calibration(s.calib)
+        det = Locator(rig, segmenter="nir").locate(s.left, s.right,
+                                                  instances=instances_from_labels(s.left_instances))
+        X = np.asarray(g["strike_point_mm"])
+        d_true = rig.f_rect * rig.baseline_mm / (X @ rig.R1.T)[2]
+        out.append((d_true, det.targets[0].disparity_px - d_true))
+    return np.array(out)
+
+
+def test_no_pixel_locking_on_generated_scenes():
+    """Disparity error against the true disparity's fractional part, on a baseline sweep of the same larvae.
+
+    The same larva seen with 10 baselines 0.02 mm apart: its true
+    disparity moves by about 0.1 px per step, through every tenth of a
+    pixel, while the scene stays the same; the per-larva mean error (its
+    systematic depth error, independent of the fractional part) is removed,
+    what is left per tenth is the pixel-locking.
+    """
+    frac, dev = [], []
+    for seed in (2, 3):
+        r = _sweep(seed)
+        frac.append(r[:, 0] % 1.0)
+        dev.append(r[:, 1] - r[:, 1].mean())
+    frac, dev = np.concatenate(frac), np.concatenate(dev)
+    b = np.minimum((frac * 10).astype(int), 9)
+    bins = np.array([dev[b == i].mean() for i in range(10) if (b == i).any()])
+    assert len(bins) >= 9
+    # measured: |bin| <= 0.014 px
+    assert np.abs(bins).max() <= 0.05, np.round(bins, 3)
