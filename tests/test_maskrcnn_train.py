@@ -101,3 +101,55 @@ def test_lite_model_is_small():
     n = sum(p.numel() for p in build_model(ModelConfig()).parameters())
     assert n * 4 < 30e6
     assert np.isclose(ModelConfig.from_dict(ModelConfig().to_dict()).image_std, 0.25)
+
+
+def test_initial_weights_from_an_imagenet_resnet50_state_dict(tmp_path):
+    from torchvision.models import resnet50
+
+    from pestloc.learn.train import load_initial_weights
+
+    sd = resnet50(weights=None).state_dict()          # a local file in the ImageNet checkpoint's layout
+    torch.save(sd, tmp_path / "resnet50.pth")
+    model = build_model(ModelConfig.reference(), trainable_backbone_layers=3)
+    info = load_initial_weights(model, tmp_path / "resnet50.pth")
+    assert info["loaded"] >= 300 and info["skipped"] <= 2   # fc.weight, fc.bias are not in the detector
+    assert torch.equal(model.backbone.body.conv1.weight, sd["conv1.weight"])
+    with pytest.raises(InputError, match="fits"):
+        torch.save({"nothing.like.this": torch.zeros(3)}, tmp_path / "foreign.pth")
+        load_initial_weights(model, tmp_path / "foreign.pth")
+
+
+def test_one_reference_training_step_runs():
+    """The reference configuration (ResNet50-FPN, SGD 0.001 / 0.9, batch 1) takes a training step."""
+    cfg = ModelConfig.reference()
+    model = build_model(cfg)
+    model.transform.min_size, model.transform.max_size = (256,), 256   # a small image: a fast test
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.001, momentum=0.9)
+    mask = torch.zeros(1, 256, 256, dtype=torch.uint8)
+    mask[0, 100:120, 40:200] = 1
+    target = {"boxes": torch.tensor([[40.0, 100.0, 200.0, 120.0]]), "labels": torch.tensor([1]), "masks": mask}
+    losses = model([torch.rand(3, 256, 256)], [target])
+    loss = sum(losses.values())
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    assert torch.isfinite(loss) and {"loss_mask", "loss_classifier", "loss_objectness"} <= set(losses)
+
+
+SHIPPED_CKPT = __import__("pathlib").Path(__file__).parent / "data" / "maskrcnn" / "maskrcnn_lite.pt"
+
+
+@pytest.fixture(scope="module")
+def default_scenes():
+    from pestloc.synthetic import make_scene
+    return [make_scene(PRESETS["default"], roi=(768, 512, 1536, 1024), rng=s, n_larvae=4, right=False)
+            for s in range(7000, 7006)]
+
+
+def test_shipped_model_torch_and_onnx_agree(default_scenes):
+    """The shipped ONNX model gives the torch checkpoint's masks (IoU >= 0.99 each, >= 20 detections)."""
+    from pestloc.segmentation.maskrcnn import DEFAULT_MODEL
+
+    r = compare_torch_onnx(SHIPPED_CKPT, DEFAULT_MODEL, [s.left for s in default_scenes])
+    assert r["torch_detections"] >= 20 and r["torch_detections"] == r["onnx_detections"], r
+    assert r["min_iou"] >= 0.99, r

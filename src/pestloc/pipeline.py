@@ -147,7 +147,7 @@ class Locator:
         self.config = config
         if isinstance(segmenter, str):
             kwargs = {}
-            if segmenter in ("nir",):
+            if segmenter in ("nir", "maskrcnn"):
                 kwargs["scale"] = ScaleHint(rig.calibration.left.fx, config.depth_range_mm)
             segmenter = get_segmenter(segmenter, **kwargs)
         self.segmenter = segmenter
@@ -266,7 +266,7 @@ class Locator:
         timings["rectify"] += _ms(t)
 
         t = time.perf_counter()
-        res, d, valid, sig, is_core = self._match_samples(tgt, grey_l, grey_r, pts_rect, win, roi)
+        res, d, valid, sig, is_core, whole = self._match_samples(tgt, grey_l, grey_r, pts_rect, win, roi)
         timings["match"] += _ms(t)
 
         t = time.perf_counter()
@@ -307,7 +307,7 @@ class Locator:
             if cfg.core_along_body:
                 t_m = time.perf_counter()
                 d_strike, sig_d = self._depth_along_body(tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid,
-                                                         d_strike, sig_d, roi, fit)
+                                                         d_strike, sig_d, roi, fit, whole)
                 dt = time.perf_counter() - t_m
                 timings["match"] += 1e3 * dt
                 t += dt  # not counted again under "triangulate"
@@ -380,8 +380,7 @@ class Locator:
         d = np.asarray(res.disparity_px, float).copy()
         valid = np.asarray(res.valid, bool)
         sig = np.where(np.isfinite(res.sigma_px), res.sigma_px, 0.5)
-        self._whole = res2  # the whole-mask matches, reused by _depth_along_body
-        return res, d, valid, sig, is_core
+        return res, d, valid, sig, is_core, res2  # res2: the whole-mask matches, reused by _depth_along_body
 
     def _match_rows(self, grey_l, grey_r, pts_rect, win, **kw):
         """Match the points; only the first (the strike point) also searches the rows around its own.
@@ -454,7 +453,7 @@ class Locator:
         return 0.8 * projected <= length_mm <= 2.0 * projected
 
     def _depth_along_body(self, tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid, d_ref, sig_ref, roi=None,
-                          fit_ref=None):
+                          fit_ref=None, whole=None):
         """The strike point's centreline disparity from two complementary matches, weighted by orientation.
 
         * The core matched on the image derivative along the body's axis: a
@@ -498,7 +497,6 @@ class Locator:
             d = self._to_centreline(pts_rect, np.asarray(res.disparity_px, float), tgt.body_width_px / 2.0, ok)
             est.append((c2, d, res, ok))
         if c2 < 0.95 and cfg.whole_blend:              # a weight under 0.05 is not worth a pass
-            whole = getattr(self, "_whole", None)
             if whole is None or len(whole.valid) != len(pts_rect):
                 whole = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, roi=roi)
             okw = np.asarray(whole.valid, bool) & inner

@@ -20,8 +20,30 @@ from ..errors import InputError
 from .model import ExportWrapper, TorchRunner, load_checkpoint
 
 
-def export_onnx(checkpoint: str | Path, out: str | Path, *, opset: int = 17, info: dict | None = None) -> Path:
-    """Write the ONNX model of a ``pestloc train`` checkpoint; returns its path."""
+def tracing_samples(cfg, n: int = 4):
+    """Network inputs ``(1, C, 384, 512)`` float32 cut from generated scenes with larvae (easy preset).
+
+    The exporter traces the network on an example, and torchvision's
+    detection graph only exports correctly when that example yields
+    detections, so it must show larvae.
+    """
+    from ..synthetic import PRESETS, make_scene
+
+    for seed in range(n):
+        sc = make_scene(PRESETS["easy"], roi=(1200, 800, 512, 384), rng=np.random.default_rng([11, seed]),
+                        n_larvae=3, right=False)
+        yield np.broadcast_to(sc.left.astype(np.float32), (1, cfg.in_channels) + sc.left.shape).copy()
+
+
+def export_onnx(checkpoint: str | Path, out: str | Path, *, opset: int = 17, info: dict | None = None,
+                sample: np.ndarray | None = None) -> Path:
+    """Write the ONNX model of a ``pestloc train`` checkpoint; returns its path.
+
+    `sample`, a ``(1, C, H, W)`` float32 network input (default: the first
+    of `tracing_samples` that gives a detection), must give at least one
+    detection; otherwise an `InputError` says so (a model that detects
+    nothing cannot be traced).
+    """
     import onnx
 
     model, cfg, ck = load_checkpoint(checkpoint)
@@ -29,8 +51,16 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, opset: int = 17, inf
     wrapper = ExportWrapper(model, cfg).eval()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    S = cfg.crop_px
-    dummy = torch.from_numpy(np.random.default_rng(0).uniform(60, 200, (1, cfg.in_channels, S, S)).astype(np.float32))
+    dummy = None
+    for cand in ([sample] if sample is not None else tracing_samples(cfg)):
+        x = torch.from_numpy(np.ascontiguousarray(cand, np.float32))
+        with torch.no_grad():
+            if len(wrapper(x)[1]):
+                dummy = x
+                break
+    if dummy is None:
+        raise InputError(f"{checkpoint}: the model detects nothing on the tracing sample, so its detection "
+                         "graph cannot be exported (train longer, or pass a sample image with larvae)")
     with warnings.catch_warnings():  # the TorchScript-based exporter's deprecation and tracer warnings
         warnings.simplefilter("ignore")
         torch.onnx.export(wrapper, (dummy,), str(out), opset_version=opset, input_names=["image"],

@@ -198,9 +198,9 @@ class ExportWrapper(nn.Module):
 
     def forward(self, image: torch.Tensor):
         x = (image - self.mean) / self.std
-        h, w = int(x.shape[-2]), int(x.shape[-1])
+        size = x.shape[-2:]                     # kept symbolic under tracing: any input size exports
         feats = self.model.backbone(x)
-        images = ImageList(x, [(h, w)])
+        images = ImageList(x, [(size[0], size[1])])
         proposals, _ = self.model.rpn(images, feats)
         dets, _ = self.model.roi_heads(feats, proposals, images.image_sizes)
         d = dets[0]
