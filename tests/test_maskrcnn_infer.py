@@ -105,3 +105,32 @@ def test_config_validation():
         MaskRcnnConfig(score_threshold=1.5)
     with pytest.raises(ValueError, match="margin_px"):
         CropLayout(margin_px=200)
+
+
+def test_shipped_model_segments_generated_larvae():
+    """The packaged ONNX model on held-out default scenes (seeds 7100+, 4 larvae each): real thresholds."""
+    from pestloc.synthetic import PRESETS, make_scene
+
+    seg = get_segmenter("maskrcnn")
+    assert seg.model_info.get("score_threshold") and seg.model_info.get("val", {}).get("AP50")
+    tp = fp = fn = 0
+    for s in range(7100, 7106):
+        sc = make_scene(PRESETS["default"], roi=(768, 512, 1536, 1024), rng=s, n_larvae=4, right=False)
+        found = seg.segment(sc.left)
+        gt = [sc.left_instances == k for k in np.unique(sc.left_instances)[1:]]
+        used = set()
+        for inst in found:
+            full = np.zeros(sc.left.shape, bool)
+            x0, y0 = inst.offset_xy
+            h, w = inst.mask.shape
+            full[y0:y0 + h, x0:x0 + w] = inst.mask
+            ious = [(full & g).sum() / (full | g).sum() if k not in used else 0.0 for k, g in enumerate(gt)]
+            k = int(np.argmax(ious)) if ious else -1
+            if k >= 0 and ious[k] >= 0.5:
+                used.add(k)
+                tp += 1
+            else:
+                fp += 1
+        fn += len(gt) - len(used)
+    f1 = 2 * tp / (2 * tp + fp + fn)
+    assert f1 >= F1_FLOOR, (tp, fp, fn)

@@ -162,7 +162,7 @@ def load_initial_weights(model, path: str | Path) -> dict:
 
 
 def validate(model, cfg: ModelConfig, dataset: CocoDataset, *, max_images: int = 0,
-             thresholds: tuple[float, ...] = (0.3, 0.4, 0.5, 0.6, 0.7), **segmenter_kw) -> dict:
+             thresholds: tuple[float, ...] = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), **segmenter_kw) -> dict:
     """COCO mask AP/AP50/AP75 and P/R/F1 at IoU 0.5 of the whole crop-based inference path.
 
     AP is computed over every detection scoring >= 0.05 (COCO practice);
