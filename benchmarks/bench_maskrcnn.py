@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 import time
 from pathlib import Path
 
@@ -53,7 +54,7 @@ def main() -> None:
 
     from pestloc.learn import crops as crops_mod
     from pestloc.segmentation.base import ScaleHint
-    from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
+    from pestloc.segmentation.maskrcnn import MaskRcnnSegmenter
     from pestloc.synthetic import PRESETS, default_calibration
 
     cal = default_calibration(rng=0)
@@ -69,7 +70,8 @@ def main() -> None:
         from pestloc.learn.model import ModelConfig, TorchRunner, build_model, load_checkpoint
         model, mcfg, _ = load_checkpoint(args.checkpoint)
         model.eval()
-        torch_seg = MaskRcnnSegmenter(runner=TorchRunner(model, mcfg), in_channels=mcfg.in_channels, scale=scale)
+        torch_seg = MaskRcnnSegmenter(runner=TorchRunner(model, mcfg), in_channels=mcfg.in_channels,
+                                      config=onnx_seg.config)   # the ONNX file's thresholds
         rows.append(("crops, torch", lambda: torch_seg.segment(full)))
         ref = build_model(ModelConfig.reference()).eval()
         lite = build_model(ModelConfig()).eval()
@@ -99,10 +101,11 @@ def main() -> None:
     print(f"\nmask refinement, {len(scenes)} default scenes (seeds 1000-{999 + len(scenes)}), ROI 1536x1024")
     print(f"{'masks':<22} {'F1':>6} {'AP':>6} {'AP50':>6} {'AP75':>6} {'mIoU':>6}")
     for refine in (False, True):
-        seg = MaskRcnnSegmenter(args.model, scale=scale, threads=args.threads, config=MaskRcnnConfig(refine=refine))
+        seg = MaskRcnnSegmenter(args.model, scale=scale, threads=args.threads,
+                                config=replace(onnx_seg.config, refine=refine))
         r = _evaluate(scenes, [_result(seg.segment(s["left"]), s["inst"].shape) for s in scenes], ap=True)
         a = {k: v or 0.0 for k, v in r["seg"].items()}
-        print(f"{'refined' if refine else 'network (56x56)':<22} {r['det']['f1'] or 0:>6.3f} {a['ap']:>6.3f} "
+        print(f"{'refined on the image' if refine else 'network (56x56)':<22} {r['det']['f1'] or 0:>6.3f} {a['ap']:>6.3f} "
               f"{a['ap50']:>6.3f} {a['ap75']:>6.3f} {r['miou']:>6.3f}")
     if torch_seg is not None:
         from pestloc.learn.export import mask_iou_pairs

@@ -112,7 +112,9 @@ def test_initial_weights_from_an_imagenet_resnet50_state_dict(tmp_path):
     torch.save(sd, tmp_path / "resnet50.pth")
     model = build_model(ModelConfig.reference(), trainable_backbone_layers=3)
     info = load_initial_weights(model, tmp_path / "resnet50.pth")
-    assert info["loaded"] >= 300 and info["skipped"] <= 2   # fc.weight, fc.bias are not in the detector
+    # every conv and norm tensor; skipped: fc.* and the BN step counters (frozen BN has none)
+    n_counters = sum(k.endswith("num_batches_tracked") for k in sd)
+    assert info["loaded"] == len(sd) - n_counters - 2 and info["loaded"] > 250
     assert torch.equal(model.backbone.body.conv1.weight, sd["conv1.weight"])
     with pytest.raises(InputError, match="fits"):
         torch.save({"nothing.like.this": torch.zeros(3)}, tmp_path / "foreign.pth")
@@ -143,7 +145,7 @@ SHIPPED_CKPT = __import__("pathlib").Path(__file__).parent / "data" / "maskrcnn"
 def default_scenes():
     from pestloc.synthetic import make_scene
     return [make_scene(PRESETS["default"], roi=(768, 512, 1536, 1024), rng=s, n_larvae=4, right=False)
-            for s in range(7000, 7006)]
+            for s in range(7000, 7008)]
 
 
 def test_shipped_model_torch_and_onnx_agree(default_scenes):

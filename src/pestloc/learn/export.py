@@ -110,8 +110,9 @@ def compare_torch_onnx(checkpoint: str | Path, onnx_path: str | Path, images: li
 
     model, cfg, _ = load_checkpoint(checkpoint)
     model.eval()
-    seg_t = MaskRcnnSegmenter(runner=TorchRunner(model, cfg), in_channels=cfg.in_channels, **segmenter_kw)
     seg_o = MaskRcnnSegmenter(onnx_path, **segmenter_kw)
+    kw = dict(segmenter_kw, config=seg_o.config)   # the same thresholds (the ONNX file's own) for both
+    seg_t = MaskRcnnSegmenter(runner=TorchRunner(model, cfg), in_channels=cfg.in_channels, **kw)
     ious, n_t, n_o = [], 0, 0
     for img in images:
         dt, do = seg_t.segment(img), seg_o.segment(img)

@@ -42,9 +42,10 @@ CropRunner = Callable[[NDArray[np.float32]], tuple[NDArray, NDArray, NDArray]]
 class MaskRcnnConfig:
     """Tunables of `MaskRcnnSegmenter` (the network's own settings travel with the model)."""
 
-    score_threshold: float = 0.5
+    score_threshold: float | None = None  # None: the model's own (chosen on its validation set), else 0.5
     mask_threshold: float = 0.5
-    refine: bool = True                  # refine each mask against the image
+    refine: bool = False                 # re-cut each mask on the image (measured: lowers AP with the
+                                         # shipped model's 56x56 masks; see docs/maskrcnn.md)
     refine_fraction: float = 0.5         # darker than this share of the body's darkness level
     refine_reach_px: int = 3             # refined mask stays within this of the network's mask
     refine_min_iou: float = 0.6          # otherwise the network's mask is kept
@@ -59,7 +60,7 @@ class MaskRcnnConfig:
     def __post_init__(self) -> None:
         for name in ("score_threshold", "mask_threshold", "refine_fraction", "refine_min_iou", "merge_overlap"):
             v = getattr(self, name)
-            if not 0 < v < 1:
+            if v is not None and not 0 < v < 1:
                 raise ValueError(f"`{name}` must be in (0, 1), got {v}")
 
 
@@ -103,8 +104,8 @@ class MaskRcnnSegmenter:
     model : path, optional
         An ONNX file written by ``pestloc export`` (default: the shipped demo model).
     config : MaskRcnnConfig, optional
-        Default: `MaskRcnnConfig` with the score threshold stored in the model
-        (the one that gave the best F1 on its validation set).
+        A ``score_threshold`` of None (the default) takes the one stored in
+        the model (the best F1 on its validation set), or 0.5.
     scale : ScaleHint, optional
         Focal length and depth range, for the proposals' sizes in mm.
     runner : callable, optional
@@ -125,10 +126,9 @@ class MaskRcnnSegmenter:
             self.model_info = onnx.info
         else:
             self.model_info = {}
-        cfg = config
-        if cfg is None:  # the operating threshold chosen on the model's validation set
-            thr = self.model_info.get("score_threshold")
-            cfg = MaskRcnnConfig(score_threshold=float(thr)) if thr else MaskRcnnConfig()
+        cfg = config or MaskRcnnConfig()
+        if cfg.score_threshold is None:  # the operating threshold chosen on the model's validation set
+            cfg = replace(cfg, score_threshold=float(self.model_info.get("score_threshold") or 0.5))
         if scale is not None:
             cfg = replace(cfg, proposals=replace(cfg.proposals, scale=scale))
         self.config = cfg
