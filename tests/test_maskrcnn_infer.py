@@ -52,8 +52,19 @@ def test_pad_crop_pads_to_multiples():
     assert np.array_equal(p[:93, :70], img[7:100, 5:75])
 
 
+def roi_sample(mask, box, M):
+    """What torchvision's mask targets hold: `mask` sampled at the M x M cell centres of `box`
+    in pixel-index coordinates (roi_align, aligned=False, one sample per cell)."""
+    import cv2
+    b0, b1, b2, b3 = box
+    u = b0 + (np.arange(M) + 0.5) * (b2 - b0) / M
+    v = b1 + (np.arange(M) + 0.5) * (b3 - b1) / M
+    mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
+    return cv2.remap(mask.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
 class BarRunner:
-    """A fake network: one detection per dark connected region of its input (boxes exact, masks full)."""
+    """A fake network: one detection per dark connected region, with the masks torchvision learns."""
 
     def __init__(self, M=56):
         self.M = M
@@ -62,9 +73,11 @@ class BarRunner:
     def __call__(self, crop):
         import cv2
         self.calls += 1
-        n, _, st, _ = cv2.connectedComponentsWithStats((crop[0, 0] < 120).astype(np.uint8))
+        dark = crop[0, 0] < 120
+        n, lab, st, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8))
         boxes = np.array([[x, y, x + w, y + h] for x, y, w, h, _ in st[1:]], np.float32).reshape(-1, 4)
-        return boxes, np.full(len(boxes), 0.9, np.float32), np.ones((len(boxes), self.M, self.M), np.float32)
+        masks = np.array([roi_sample(lab == k + 1, b, self.M) for k, b in enumerate(boxes)], np.float32)
+        return boxes, np.full(len(boxes), 0.9, np.float32), masks.reshape(-1, self.M, self.M)
 
 
 @pytest.mark.parametrize("refine", [False, True])
@@ -83,13 +96,31 @@ def test_segmenter_pastes_masks_at_the_right_place(refine):
     assert seg.last_stats["crops"] == 1 and seg.runner.calls == 1
 
 
-def test_a_long_body_cut_by_two_crops_is_one_instance():
-    img = bar_image(x0=100, x1=700, y0=200, y1=214)
+@pytest.mark.parametrize("length", [450, 540, 600, 800])
+def test_a_long_body_cut_by_several_crops_is_one_instance(length):
+    img = bar_image(x0=100, x1=100 + length, y0=200, y1=214, shape=(480, 1000))
     seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
     out = seg.segment(img)
     assert seg.last_stats["crops"] >= 2 and seg.runner.calls == 1   # one mosaic, one network call
     assert len(out) == 1
-    assert out[0].mask.sum() >= 0.97 * 600 * 14
+    assert out[0].mask.sum() >= 0.97 * length * 14
+
+
+def test_a_thin_diagonal_body_pastes_back_onto_itself():
+    """Paste geometry on the hard case: a 6 px wide anti-diagonal body (its box is mostly empty)."""
+    import cv2
+    img = np.full((400, 400), 170, np.uint8)
+    cv2.line(img, (300, 60), (90, 280), 70, 6)
+    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
+    out = seg.segment(img)
+    assert len(out) == 1
+    full = np.zeros(img.shape, bool)
+    x0, y0 = out[0].offset_xy
+    h, w = out[0].mask.shape
+    full[y0:y0 + h, x0:x0 + w] = out[0].mask
+    truth = img < 120
+    # measured 0.893 (the 56x56 grid over a 210x220 box is 3.8 px a cell); half a pixel off gave 0.731
+    assert (full & truth).sum() / (full | truth).sum() > 0.85
 
 
 def test_registry_and_bad_model_files(tmp_path):

@@ -57,6 +57,10 @@ def test_resume_continues_from_the_checkpoint(overfit):
               log=lambda s: None)
     assert s["iterations"] == 104
     assert load_checkpoint(root / "run" / "last.pt")[2]["iteration"] == 104
+    import json
+    starts = [json.loads(line) for line in (root / "run" / "train_log.jsonl").read_text().splitlines()
+              if '"event": "start"' in line]
+    assert [e["at_iteration"] for e in starts] == [0, 100]     # it went on from the checkpoint
 
 
 def test_corrupt_and_mismatched_checkpoints(tmp_path):

@@ -22,7 +22,7 @@ def _need_torch() -> None:
         raise InputError("pestloc train needs PyTorch: pip install 'pestloc[torch]'") from None
 
 
-def coco_path(data: Path) -> Path:
+def coco_path(data: Path, what: str = "training data") -> Path:
     """A COCO file, or a folder holding ``coco_left.json`` (``pestloc synth``) or ``train.json``."""
     if data.is_dir():
         for name in ("coco_left.json", "train.json", "coco.json"):
@@ -30,7 +30,7 @@ def coco_path(data: Path) -> Path:
                 return data / name
         raise InputError(f"{data} holds no coco_left.json, train.json or coco.json")
     if not data.is_file():
-        raise InputError(f"training data not found: {data}")
+        raise InputError(f"{what} not found: {data}")
     return data
 
 
@@ -73,7 +73,7 @@ def train(
         raise InputError(f"--trainable-layers must be in 0..5, got {trainable_layers}")
     ds = load_coco(coco_path(data))
     if val is not None:
-        train_set, val_set = ds, load_coco(coco_path(val))
+        train_set, val_set = ds, load_coco(coco_path(val, "validation data"))
     else:
         if not 0 < val_fraction < 1:
             raise InputError(f"--val-fraction must be in (0, 1), got {val_fraction}")

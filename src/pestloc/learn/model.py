@@ -226,7 +226,7 @@ def load_checkpoint(path) -> tuple[MaskRCNN, ModelConfig, dict]:
     if not isinstance(ck, dict) or ck.get("format") != "pestloc-maskrcnn":
         raise InputError(f"{path} is not a pestloc Mask R-CNN checkpoint (made by `pestloc train`)")
     cfg = ModelConfig.from_dict(ck["config"])
-    model = build_model(cfg)
+    model = build_model(cfg, trainable_backbone_layers=int(ck.get("trainable_backbone_layers", 5)))
     try:
         model.load_state_dict(ck["state_dict"])
     except RuntimeError as e:

@@ -77,8 +77,7 @@ class CropSampler:
         for i, s in enumerate(dataset.samples):
             img = s.load_image()
             grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-            self.images.append(grey if model_cfg.in_channels == 1 else
-                               (img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)))
+            self.images.append(grey)      # inference sees grey too (copied into 3 channels if need be)
             m = s.masks()
             self.masks.append(m)
             for b in boxes_from_masks(m):
@@ -119,8 +118,8 @@ class CropSampler:
         patch, m = patch[o:o + S, o:o + S], m[:, o:o + S, o:o + S]
         area = m.sum(axis=(1, 2))
         m = m[(area >= 30) & (area >= 0.3 * area_big)]
-        x = torch.from_numpy(np.ascontiguousarray(patch)).float().div_(255.0)
-        x = x[None] if x.ndim == 2 else x.permute(2, 0, 1)
+        x = torch.from_numpy(np.ascontiguousarray(patch)).float().div_(255.0)[None]
+        x = x.expand(self.cfg.in_channels, -1, -1).contiguous()
         boxes = boxes_from_masks(m) if len(m) else np.zeros((0, 4), np.float32)
         target = {"boxes": torch.as_tensor(boxes, dtype=torch.float32).reshape(-1, 4),
                   "labels": torch.ones(len(m), dtype=torch.int64),
@@ -280,16 +279,19 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
                 history.append(rec)
                 with log_path.open("a") as fh:
                     fh.write(json.dumps(rec) + "\n")
-                ap50 = rec.get("val", {}).get("AP50", -1.0)
+                ap50 = rec.get("val", {}).get("AP50")
+                ap50 = -1.0 if ap50 is None else ap50          # a validation set without larvae has no AP
                 state = checkpoint_dict(model, model_cfg, iteration=it, best_ap50=max(best, ap50),
-                                        history=history, optimizer=opt.state_dict(), train=asdict(train_cfg))
+                                        history=history, optimizer=opt.state_dict(), train=asdict(train_cfg),
+                                        trainable_backbone_layers=trainable_backbone_layers)
                 torch.save(state, out / "last.pt")
                 if ap50 >= best:
                     best = ap50
                     torch.save(state, out / "best.pt")
+                v = rec.get("val") or {}
                 log(f"epoch {epoch + 1}: loss {rec['loss']:.3f}"
-                    + (f", val AP {rec['val']['AP']:.3f} AP50 {rec['val']['AP50']:.3f} F1 {rec['val']['F1']:.3f}"
-                       if "val" in rec else ""))
+                    + (f", val AP {v['AP']:.3f} AP50 {v['AP50']:.3f}" if v.get("AP") is not None else "")
+                    + (f", F1 {v['F1']:.3f}" if v else ""))
     summary = {**meta, "wall_s": time.perf_counter() - t_start, "best_ap50": best, "history": history}
     (out / "train_summary.json").write_text(json.dumps(summary, indent=1))
     return summary

@@ -201,23 +201,27 @@ class MaskRcnnSegmenter:
         H, W = shape_hw
         x0, y0, x1, y1 = (int(v) for v in crop)
         cw, ch = x1 - x0, y1 - y0
+        # torchvision learns the M x M mask over the box in pixel-index coordinates (its training
+        # targets come from roi_align with aligned=False): cell j's centre is at index
+        # b0 + (j + 0.5) * w / M, so pixel u samples cell (u - b0) * M / w - 0.5, and the mask
+        # reaches half a pixel past the box's right and bottom edges.
         bx0, by0 = int(np.floor(max(b[0], 0))), int(np.floor(max(b[1], 0)))
-        bx1, by1 = int(np.ceil(min(b[2], cw))), int(np.ceil(min(b[3], ch)))
+        bx1, by1 = int(np.ceil(min(b[2] + 0.5, cw))), int(np.ceil(min(b[3] + 0.5, ch)))
         if bx1 - bx0 < 2 or by1 - by0 < 2:
             return None
-        # the M x M probabilities cover the float box [b0, b2] x [b1, b3]
         M = p.shape[-1]
         sx, sy = M / max(b[2] - b[0], 1e-3), M / max(b[3] - b[1], 1e-3)
-        A = np.array([[sx, 0, (bx0 + 0.5 - b[0]) * sx - 0.5], [0, sy, (by0 + 0.5 - b[1]) * sy - 0.5]], np.float32)
+        A = np.array([[sx, 0, (bx0 - b[0]) * sx - 0.5], [0, sy, (by0 - b[1]) * sy - 0.5]], np.float32)
         prob = cv2.warpAffine(p.astype(np.float32), A, (bx1 - bx0, by1 - by0),
-                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
         m = prob >= cfg.mask_threshold
         if not m.any():
             return None
         e = 2
         cut = ((bx0 <= e and x0 > 0) or (by0 <= e and y0 > 0)
                or (bx1 >= cw - e and x1 < W) or (by1 >= ch - e and y1 < H))
-        return {"mask": m, "offset": (x0 + bx0, y0 + by0), "score": score, "cut": bool(cut)}
+        return {"mask": m, "offset": (x0 + bx0, y0 + by0), "score": score, "cut": bool(cut),
+                "crop": (x0, y0, x1, y1)}
 
     def _merge(self, dets: list[dict]) -> list[dict]:
         """One detection per larva: uncut before cut, then by score; overlapping ones are absorbed."""
@@ -227,9 +231,16 @@ class MaskRcnnSegmenter:
             absorbed = False
             for k in kept:
                 inter = _overlap(k, d)
-                if inter >= self.config.merge_overlap * min(k["mask"].sum(), d["mask"].sum()):
-                    if k["cut"] and d["cut"]:
+                if k["cut"] and d["cut"]:
+                    # two pieces of one long body seen by overlapping tiles: compare them where both
+                    # tiles see, not over the whole pieces
+                    same = inter > 0 and inter >= self.config.merge_overlap * min(
+                        _area_in(k, _common(k["crop"], d["crop"])), _area_in(d, _common(k["crop"], d["crop"])))
+                    if same:
                         _union_into(k, d)
+                else:
+                    same = inter >= self.config.merge_overlap * min(k["mask"].sum(), d["mask"].sum())
+                if same:
                     absorbed = True
                     break
             if not absorbed:
@@ -314,6 +325,21 @@ def _overlap(a: dict, b: dict) -> float:
     if x1 <= x0 or y1 <= y0:
         return 0.0
     return float((a["mask"][y0 - ay:y1 - ay, x0 - ax:x1 - ax] & b["mask"][y0 - by:y1 - by, x0 - bx:x1 - bx]).sum())
+
+
+def _common(a, b) -> tuple[int, int, int, int]:
+    """Intersection of two ``x0, y0, x1, y1`` rectangles (possibly empty)."""
+    return max(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), min(a[3], b[3])
+
+
+def _area_in(d: dict, rect) -> float:
+    """Mask pixels of detection `d` inside `rect`."""
+    ox, oy = d["offset"]
+    h, w = d["mask"].shape
+    x0, y0, x1, y1 = max(rect[0], ox), max(rect[1], oy), min(rect[2], ox + w), min(rect[3], oy + h)
+    if x1 <= x0 or y1 <= y0:
+        return 0.0
+    return float(d["mask"][y0 - oy:y1 - oy, x0 - ox:x1 - ox].sum())
 
 
 def _union_into(a: dict, b: dict) -> None:
