@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from ..errors import InputError
 from ..learn.crops import CropLayout, ProposalConfig, layout_crops, propose
 from ..types import Instance
-from .base import ScaleHint, to_grey
+from .base import ScaleHint
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "maskrcnn_lite.onnx"
 

@@ -410,7 +410,7 @@ class NirSegmenter:
         parts = [lab == j for j in range(1, n) if st[j, cv2.CC_STAT_AREA] >= cfg.min_part_fraction * area]
         return parts or [mask]
 
-    def _shape_ok(self, ft: dict) -> bool:
+    def _shape_checks(self, ft: dict) -> dict[str, bool]:
         """Shape filters in physical units over the whole depth range, and the darkness level."""
         cfg = self.config
         f = cfg.scale.focal_px
@@ -418,9 +418,12 @@ class NirSegmenter:
         amin, amax = cfg.area_mm2[0] * (f / z1) ** 2, cfg.area_mm2[1] * (f / z0) ** 2
         wmin, wmax = cfg.width_mm[0] * f / z1, cfg.width_mm[1] * f / z0
         lmin, lmax = cfg.length_mm[0] * f / z1, cfg.length_mm[1] * f / z0
-        return bool(amin <= ft["area_px"] <= amax and wmin <= ft["width_px"] <= wmax
-                    and lmin <= ft["length_px"] <= lmax and ft["elongation"] >= cfg.min_elongation
-                    and ft["level"] >= cfg.min_level)
+        return {"area": amin <= ft["area_px"] <= amax, "width": wmin <= ft["width_px"] <= wmax,
+                "length": lmin <= ft["length_px"] <= lmax, "elongation": ft["elongation"] >= cfg.min_elongation,
+                "level": ft["level"] >= cfg.min_level}
+
+    def _shape_ok(self, ft: dict) -> bool:
+        return all(self._shape_checks(ft).values())
 
     def _accept(self, ft: dict) -> bool:
         """Shape filters, then the appearance filters (module doc)."""
@@ -429,15 +432,7 @@ class NirSegmenter:
     def failed_filters(self, ft: dict) -> list[str]:
         """Names of the filters that features `ft` fail (empty: accepted); for diagnostics."""
         cfg = self.config
-        f = cfg.scale.focal_px
-        z0, z1 = cfg.scale.depth_range_mm
-        amin, amax = cfg.area_mm2[0] * (f / z1) ** 2, cfg.area_mm2[1] * (f / z0) ** 2
-        wmin, wmax = cfg.width_mm[0] * f / z1, cfg.width_mm[1] * f / z0
-        lmin, lmax = cfg.length_mm[0] * f / z1, cfg.length_mm[1] * f / z0
-        checks = {
-            "area": amin <= ft["area_px"] <= amax, "width": wmin <= ft["width_px"] <= wmax,
-            "length": lmin <= ft["length_px"] <= lmax, "elongation": ft["elongation"] >= cfg.min_elongation,
-            "level": ft["level"] >= cfg.min_level}
+        checks = self._shape_checks(ft)
         if not ft.get("shape_only"):
             checks.update({
                 "median_darkness": ft["median_darkness"] <= cfg.max_median_darkness,
