@@ -215,3 +215,52 @@ def test_big_dark_components_split_by_raising_the_threshold():
     assert all(max((_iou(i, t) for i in off), default=0) < 0.5 for t in truths)
     on = NirSegmenter(NirConfig(split_steps=8), scale=SCALE, keep_all=True).segment(img)
     assert all(max((_iou(i, t) for i in on), default=0) >= 0.6 for t in truths)
+
+
+# ------------------------------------------------ speed-ups equal the plain computations
+def test_sparse_components_equal_opencv_stats():
+    from pestloc.segmentation.nir import _components
+    rng = np.random.default_rng(3)
+    mask = (cv2.GaussianBlur(rng.random((300, 400)).astype(np.float32), (0, 0), 3) > 0.53).astype(np.uint8)
+    values = rng.integers(0, 256, mask.shape, dtype=np.uint8)
+    n, lab, st, lv, dv = _components(mask, values)
+    n_ref, lab_ref, st_ref, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    assert n == n_ref > 10 and np.array_equal(lab, lab_ref)
+    assert np.array_equal(st[1:], st_ref[1:])
+    assert np.array_equal(lv, lab_ref[mask > 0]) and np.array_equal(dv, values[mask > 0])
+
+
+def test_median_is_numpys_bit_for_bit():
+    from pestloc.segmentation.nir import _median
+    rng = np.random.default_rng(4)
+    for n in (1, 2, 3, 10, 11, 256, 257):
+        v = (rng.random(n) * 255).astype(np.float32)
+        assert _median(v) == np.median(v) and _median(v).dtype == np.float32
+
+
+def test_window_of_a_component_gives_the_full_array_features():
+    # `_component_mask` and `_features` work on a window around one label; the result must equal
+    # closing, filling and measuring on the whole array (as before the windows)
+    from pestloc.segmentation.nir import _DISC3, _features, _fill_small_holes
+    rng = np.random.default_rng(5)
+    H, W = 160, 260
+    lab2 = np.zeros((H, W), np.int32)
+    cv2.ellipse(lab2, (130, 80), (90, 9), 20, 0, 360, 1, -1)       # a larva-like band
+    lab2[78:81, 100:110] = 0                                       # a small hole
+    cv2.circle(lab2, (20, 20), 6, 2, -1)                           # another label
+    s = cv2.GaussianBlur(rng.normal(150, 20, (H, W)).astype(np.float32), (0, 0), 1.0)
+    bgu = np.full((H, W), 180, np.float32) + rng.normal(0, 3, (H, W)).astype(np.float32)
+    d = (bgu - s) / bgu
+    seg = NirSegmenter(scale=SCALE)
+    (wx, wy), mask_w = seg._component_mask(lab2, 1)
+    assert mask_w.size < 0.6 * lab2.size
+    full = _fill_small_holes(cv2.morphologyEx((lab2 == 1).astype(np.uint8), cv2.MORPH_CLOSE, _DISC3))
+    assert mask_w.sum() == full.sum() and np.array_equal(full[wy:wy + mask_w.shape[0], wx:wx + mask_w.shape[1]],
+                                                         mask_w)
+    win = (slice(wy, wy + mask_w.shape[0]), slice(wx, wx + mask_w.shape[1]))
+    parts, pre = seg._split(mask_w, 0.6)
+    f_win = _features(mask_w, d[win], s[win], bgu[win], 0.6, None, pre)
+    f_full = _features(full, d, s, bgu, 0.6)
+    assert f_win.keys() == f_full.keys()
+    for k in f_full:
+        assert f_win[k] == pytest.approx(f_full[k], rel=1e-5, abs=1e-9), k

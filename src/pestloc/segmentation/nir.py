@@ -54,6 +54,7 @@ an area filter. See docs/segmentation.md for the measured numbers.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -171,6 +172,9 @@ class NirSegmenter:
         self.keep_all = keep_all
         self.last_features: list[dict] = []
         self.last_prefilter: list[dict] = []
+        k = int(round(cfg.background_kernel_mm * cfg.scale.focal_px / cfg.scale.depth_range_mm[0]
+                      * cfg.detect_scale)) | 1
+        self._bg_kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
 
     # ------------------------------------------------------------ public
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
@@ -184,27 +188,26 @@ class NirSegmenter:
         small = grey if ds == 1 else cv2.resize(grey, (max(int(round(W * ds)), 1), max(int(round(H * ds)), 1)),
                                                 interpolation=cv2.INTER_AREA)
         sm = cv2.GaussianBlur(small, (0, 0), max(cfg.blur_sigma_px * ds, 0.5))
-        k = int(round(cfg.background_kernel_mm * f / z0 * ds)) | 1
-        bg = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
+        bg = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, self._bg_kernel)
         leaf = float(np.percentile(sm[::4, ::4], 90))
         floor = max(cfg.background_floor_dn, cfg.min_background * leaf)
-        # relative darkness in 1/255 steps, uint8, with OpenCV's saturating arithmetic
+        # relative darkness in 1/255 steps, uint8, with OpenCV's saturating arithmetic; 0 where
+        # bg < floor (bg is an integer, so bg >= floor is bg >= ceil(floor))
         d8 = cv2.divide(cv2.subtract(bg, sm), cv2.max(bg, int(np.ceil(floor))), scale=255)
-        d8[bg < floor] = 0
+        cv2.bitwise_and(d8, cv2.compare(bg, float(np.ceil(floor)), cv2.CMP_GE), dst=d8)
         thr = self._threshold(d8)
-        weak = ((d8 >= int(np.ceil(thr * cfg.hysteresis_ratio * 255)))
-                & (d8 <= int(cfg.max_darkness * 255))).astype(np.uint8)
-        strong = (d8 >= int(np.ceil(thr * 255))) & (weak > 0)
-        n, lab, st, _ = cv2.connectedComponentsWithStats(weak, connectivity=8)
+        weak = cv2.bitwise_and(cv2.inRange(d8, int(np.ceil(thr * cfg.hysteresis_ratio * 255)),
+                                           int(cfg.max_darkness * 255)), 1)
+        n, lab, st, lv, dv = _components(weak, d8)
         self.last_features = []
         self.last_prefilter = []
         if n <= 1:
             return []
-        seeded = np.bincount(lab[strong], minlength=n) > 0
+        seeded = np.bincount(lv[dv >= int(np.ceil(thr * 255))], minlength=n) > 0
         big = (st[:, cv2.CC_STAT_AREA] >= 0.5 * cfg.area_mm2[0] * (f / z1 * ds) ** 2) & seeded
         big[0] = False
-        sel = big[lab]
-        mean_dark = np.bincount(lab[sel], weights=d8[sel], minlength=n) / np.maximum(st[:, 4], 1) / 255.0
+        mean_dark = np.bincount(lv, weights=dv, minlength=n) / np.maximum(st[:, 4], 1) / 255.0
+        mean_dark[~big] = 0.0
         amin, amax = cfg.area_mm2[0] * (f / z1) ** 2, cfg.area_mm2[1] * (f / z0) ** 2
         lmin = cfg.length_mm[0] * f / z1
         out = []
@@ -295,6 +298,47 @@ class NirSegmenter:
         touching neighbours then come apart).
         """
         cfg = self.config
+        crop = self._crop(grey, bg, box, seed_lr, floor)
+        if crop is None:
+            return []
+        (X0, Y0), s, bgu, d, seed = crop
+        level = float(np.percentile(d[seed], 75))
+        first: list = []
+        for frac in cfg.refine_fractions:
+            t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio, t_min)
+            n2, lab2 = cv2.connectedComponents(cv2.inRange(d, t, cfg.max_darkness), connectivity=8)
+            if n2 <= 1:
+                break
+            on_seed = np.bincount(lab2[seed], minlength=n2)
+            on_seed[0] = 0
+            if frac == cfg.refine_fractions[0]:
+                chosen = np.flatnonzero(on_seed == on_seed.max())
+            else:
+                chosen = np.flatnonzero(on_seed >= np.maximum(0.5 * np.bincount(lab2.ravel(), minlength=n2), 1))
+            masks: dict = {}                          # j -> (window, closed and filled mask there)
+            for open_fraction in cfg.open_fractions:
+                found = []
+                for j in chosen:
+                    if j not in masks:
+                        masks[j] = self._component_mask(lab2, j)
+                    (wx, wy), mask = masks[j]
+                    win = (slice(wy, wy + mask.shape[0]), slice(wx, wx + mask.shape[1]))
+                    found += self._pieces(mask, d[win], s[win], bgu[win], level, open_fraction,
+                                          (X0 + wx, Y0 + wy))
+                if not first:
+                    first = found
+                if any(f["ok"] for _, f in found):
+                    return found if self.keep_all else [r for r in found if r[1]["ok"]]
+        return first if self.keep_all else []
+
+    def _crop(self, grey, bg, box, seed_lr, floor):
+        """Full-resolution arrays of a low-res seed's box, padded by half the widest body.
+
+        Returns ``(X0, Y0)``, the smoothed image ``s``, the upsampled
+        background ``bgu``, the relative darkness ``d`` (float32) and the
+        seed mask there; None when the seed vanishes at full resolution.
+        """
+        cfg = self.config
         H, W = grey.shape
         ds = cfg.detect_scale
         pad = int(np.ceil(cfg.width_mm[1] * cfg.scale.focal_px / cfg.scale.depth_range_mm[0] * 0.5)) + 4
@@ -312,45 +356,53 @@ class NirSegmenter:
         seed_c = np.zeros((ly1 - ly0, lx1 - lx0), np.uint8)
         sy, sx = y - ly0, x - lx0
         seed_c[sy:sy + h, sx:sx + w] = seed_lr[:seed_c.shape[0] - sy, :seed_c.shape[1] - sx]
-        seed = cv2.warpAffine(seed_c, M, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+        seed = cv2.warpAffine(seed_c, M, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP).view(bool)
         if not seed.any():
-            return []
-        d = (bgu - s) / np.maximum(bgu, floor)
-        d[bgu < floor] = 0
-        level = float(np.percentile(d[seed], 75))
-        first: list = []
-        for frac in cfg.refine_fractions:
-            t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio, t_min)
-            n2, lab2 = cv2.connectedComponents(((d >= t) & (d <= cfg.max_darkness)).astype(np.uint8),
-                                               connectivity=8)
-            if n2 <= 1:
-                break
-            on_seed = np.bincount(lab2[seed], minlength=n2)
-            size_px = np.bincount(lab2.ravel(), minlength=n2)
-            on_seed[0] = 0
-            for open_fraction in cfg.open_fractions:
-                found = []
-                for j in np.flatnonzero(on_seed >= np.maximum(0.5 * size_px, 1) if frac != cfg.refine_fractions[0]
-                                        else on_seed == on_seed.max()):
-                    mask = cv2.morphologyEx((lab2 == j).astype(np.uint8), cv2.MORPH_CLOSE,
-                                            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
-                    mask = _fill_small_holes(mask)
-                    parts = self._split(mask, open_fraction)
-                    if len(parts) == 1 and cfg.touch_fractions:
-                        parts = self._split_touching(parts[0], d, level)
-                    for part in parts:
-                        feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok)
-                        feat["ok"] = self._accept(feat)
-                        ys, xs = np.nonzero(part)
-                        yy0, yy1, xx0, xx1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-                        score = float(np.clip((feat["level"] - 0.3) / 0.4, 0.0, 1.0))
-                        inst = Instance(part[yy0:yy1, xx0:xx1].copy(), (X0 + int(xx0), Y0 + int(yy0)), score)
-                        found.append((inst, feat))
-                if not first:
-                    first = found
-                if any(f["ok"] for _, f in found):
-                    return found if self.keep_all else [r for r in found if r[1]["ok"]]
-        return first if self.keep_all else []
+            return None
+        d = bgu - s
+        d /= np.maximum(bgu, floor)
+        if cv2.minMaxLoc(bgu)[0] < floor:
+            d[bgu < floor] = 0
+        return (X0, Y0), s, bgu, d, seed
+
+    def _component_mask(self, lab2: NDArray[np.int32], j: int):
+        """Label `j` of `lab2`, closed and its small holes filled, in a window around it.
+
+        Returns the window's ``(x, y)`` in `lab2` and the mask there. The
+        window reaches beyond the label's box by more than any later
+        operation looks (closing, the opening of `_split`, the high-pass
+        of `_features`), so its results equal those on the whole of
+        `lab2`; it starts at even coordinates so that connected
+        components (2x2 blocks) number pieces in the same order.
+        """
+        bx, by, bw, bh = cv2.boundingRect((lab2 == j).view(np.uint8))
+        # the opening disc is < open_fraction * body width + 2, and the body fits in the box (+1 at
+        # the border of lab2, where the closing may add a row)
+        m = max(_HP_RADIUS + 1, int(max(self.config.open_fractions) * (min(bw, bh) + 2) / 2) + 3)
+        x0, y0 = max(bx - m, 0) & ~1, max(by - m, 0) & ~1
+        x1, y1 = min(bx + bw + m, lab2.shape[1]), min(by + bh + m, lab2.shape[0])
+        comp = (lab2[y0:y1, x0:x1] == j).view(np.uint8)
+        return (x0, y0), _fill_small_holes(cv2.morphologyEx(comp, cv2.MORPH_CLOSE, _DISC3))
+
+    def _pieces(self, mask, d, s, bgu, level, open_fraction, xy) -> list:
+        """(instance, features) of each piece of a closed mask after the opening (window arrays).
+
+        ``xy`` is the window's offset in the image.
+        """
+        cfg = self.config
+        parts, pre = self._split(mask, open_fraction)
+        if len(parts) == 1 and cfg.touch_fractions:
+            parts = self._split_touching(parts[0], d, level)
+        out = []
+        for part in parts:
+            feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok,
+                             pre if part is mask else None)     # the unsplit mask: reuse its distances
+            feat["ok"] = self._accept(feat)
+            xx0, yy0, ww, hh = cv2.boundingRect(part.view(np.uint8))
+            score = float(np.clip((feat["level"] - 0.3) / 0.4, 0.0, 1.0))
+            out.append((Instance(part[yy0:yy0 + hh, xx0:xx0 + ww].copy(), (xy[0] + xx0, xy[1] + yy0), score),
+                        feat))
+        return out
 
     def _split_touching(self, mask: NDArray[np.bool_], d: NDArray, level: float) -> list[NDArray[np.bool_]]:
         """Split larvae lying side by side or end to end by the lighter seam between them.
@@ -365,8 +417,7 @@ class NirSegmenter:
         area = float(mask.sum())
         m8 = mask.astype(np.uint8)
         for frac in cfg.touch_fractions:
-            core = cv2.morphologyEx((mask & (d >= frac * level)).astype(np.uint8), cv2.MORPH_OPEN,
-                                    cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
+            core = cv2.morphologyEx((mask & (d >= frac * level)).astype(np.uint8), cv2.MORPH_OPEN, _DISC3)
             n, lab, st, _ = cv2.connectedComponentsWithStats(core, connectivity=4)
             big = [j for j in range(1, n) if st[j, cv2.CC_STAT_AREA] >= cfg.min_part_fraction * area]
             if len(big) < 2:
@@ -387,28 +438,35 @@ class NirSegmenter:
                 return parts
         return [mask]
 
-    def _split(self, mask: NDArray[np.bool_], open_fraction: float) -> list[NDArray[np.bool_]]:
+    def _split(self, mask: NDArray[np.bool_], open_fraction: float):
         """Open the mask with a disc of `open_fraction` of the body width; one part per big piece.
 
         Bands thinner than the body (leaf-edge shadows, veins touching the
         larva) and narrow necks (larvae touching end to side) are cut; a
         capsule-shaped body wider than the disc survives the opening intact.
+        Returns the parts (``[mask]`` itself when uncut) and the mask's
+        inner distance, ridge and median ridge distance (None when not
+        computed), which `_features` reuses.
         """
         cfg = self.config
-        m8 = mask.astype(np.uint8)
-        dist = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-        ridge = (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8))) & (dist > 1.0)
+        m8 = mask.view(np.uint8)
+        dist = _inner_distance(m8)
+        ridge = _ridge(dist)
         if open_fraction <= 0 or not ridge.any():
-            return [mask]
-        body_px = 2.0 * float(np.median(dist[ridge]))
-        k = int(round(open_fraction * body_px)) | 1
+            return [mask], (dist, ridge, None)
+        half = float(_median(dist[ridge]))
+        pre = (dist, ridge, half)
+        k = int(round(open_fraction * 2.0 * half)) | 1
         if k < 3:
-            return [mask]
-        opened = cv2.morphologyEx(m8, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-        n, lab, st, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
-        area = float(m8.sum())
-        parts = [lab == j for j in range(1, n) if st[j, cv2.CC_STAT_AREA] >= cfg.min_part_fraction * area]
-        return parts or [mask]
+            return [mask], pre
+        opened = cv2.morphologyEx(m8, cv2.MORPH_OPEN, _disc(k))
+        n, lab = cv2.connectedComponents(opened, connectivity=8)
+        min_px = cfg.min_part_fraction * float(cv2.countNonZero(m8))
+        if n == 2:                                     # one piece (the usual case)
+            return ([lab == 1] if cv2.countNonZero(opened) >= min_px else [mask]), pre
+        sizes = np.bincount(lab.ravel(), minlength=n)
+        parts = [lab == j for j in range(1, n) if sizes[j] >= min_px]
+        return parts or [mask], pre
 
     def _shape_checks(self, ft: dict) -> dict[str, bool]:
         """Shape filters in physical units over the whole depth range, and the darkness level."""
@@ -447,68 +505,141 @@ class NirSegmenter:
         return bad or (["appearance_skipped"] if ft.get("shape_only") else [])
 
 
+def _components(mask01: NDArray[np.uint8], values: NDArray[np.uint8]):
+    """``cv2.connectedComponentsWithStats`` of a sparse 0/1 mask, 8-connected, faster.
+
+    OpenCV's statistics pass over every pixel (14 ms on a 1536x1024 mask
+    with 4 % on, against 2.5 ms for the labels alone); here they come from
+    the on pixels only. Returns ``n, labels, stats`` (x, y, w, h, area per
+    label as OpenCV's; row 0, the background, left zero), and the labels
+    and `values` of the on pixels in raster order.
+    """
+    n, lab = cv2.connectedComponents(mask01, connectivity=8)
+    st = np.zeros((n, 5), np.int32)
+    if n <= 1:
+        return n, lab, st, np.zeros(0, np.int32), np.zeros(0, values.dtype)
+    on = mask01.view(bool)
+    lv, dv = lab[on], values[on]
+    xy = cv2.findNonZero(mask01).reshape(-1, 2)        # raster order, as lab[on]
+    x0, y0 = np.full(n, mask01.shape[1], np.int32), np.full(n, mask01.shape[0], np.int32)
+    x1, y1 = np.full(n, -1, np.int32), np.full(n, -1, np.int32)
+    np.minimum.at(x0, lv, xy[:, 0])
+    np.maximum.at(x1, lv, xy[:, 0])
+    np.minimum.at(y0, lv, xy[:, 1])
+    np.maximum.at(y1, lv, xy[:, 1])
+    st[1:, 0], st[1:, 1] = x0[1:], y0[1:]
+    st[1:, 2], st[1:, 3] = x1[1:] - x0[1:] + 1, y1[1:] - y0[1:] + 1
+    st[:, 4] = np.bincount(lv, minlength=n)
+    st[0, 4] = 0
+    return n, lab, st, lv, dv
+
+
+_HP_RADIUS = 12                                  # of the sigma-3 float Gaussian of `_features` (25 taps)
+_DISC3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+_SQUARE3 = np.ones((3, 3), np.uint8)
+
+
+def _median(v: NDArray[np.float32]) -> np.float32:
+    """``np.median`` of a 1-D float32 array, bit for bit, at half its overhead (it runs ~5x per candidate)."""
+    k = v.size // 2
+    if v.size == 0:
+        return np.median(v)                           # nan, with numpy's warning
+    if v.size % 2:
+        return np.partition(v, k)[k]
+    p = np.partition(v, (k - 1, k))
+    return (p[k - 1] + p[k]) * np.float32(0.5)      # np.mean of two float32: their float32 sum, halved
+
+
+@lru_cache(maxsize=64)
+def _disc(k: int) -> NDArray[np.uint8]:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+
+
+def _pad1(m8: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    return cv2.copyMakeBorder(m8, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+
+
+def _inner_distance(m8: NDArray[np.uint8], mask_size: int = 5) -> NDArray[np.float32]:
+    """L2 (chamfer) distance of mask pixels to the background, the image border counting as background."""
+    return cv2.distanceTransform(_pad1(m8), cv2.DIST_L2, mask_size)[1:-1, 1:-1]
+
+
+def _ridge(dist: NDArray[np.float32]) -> NDArray[np.bool_]:
+    """Local maxima of the inner distance deeper than 1 px: the mask's medial ridge."""
+    return (dist >= cv2.dilate(dist, _SQUARE3)) & (dist > 1.0)
+
+
 def _fill_small_holes(m8: NDArray[np.uint8]) -> NDArray[np.bool_]:
     """Fill the holes of a mask (specular stripes along the back) but not wide ones.
 
     A hole that holds a disc of half the body width (the inside of a curled
     larva's ring) stays open, so a curl keeps its band shape.
     """
-    ff = np.pad(m8, 1)
+    ff = _pad1(m8)
     cv2.floodFill(ff, None, (0, 0), 2)
+    if cv2.countNonZero(ff) == ff.size:                    # no hole: ff is 1 (mask) or 2 (outside)
+        return m8.astype(bool)
     filled = ff[1:-1, 1:-1] != 2
     holes = filled & (m8 == 0)
-    if not holes.any():
-        return filled
-    dist = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    dist = _inner_distance(m8, 3)
     half = float(dist.max())                               # about half the body width
-    hd = cv2.distanceTransform(np.pad(holes.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    hd = _inner_distance(holes.view(np.uint8), 3)
     if hd.max() < 0.5 * half:
         return filled
-    n, lab = cv2.connectedComponents(holes.astype(np.uint8), connectivity=4)
+    n, lab = cv2.connectedComponents(holes.view(np.uint8), connectivity=4)
     wide = np.zeros(n, bool)
     wide[np.unique(lab[hd >= 0.5 * half])] = True
     wide[0] = False
     return filled & ~wide[lab]
 
 
-def _shape(m8: NDArray[np.uint8], level: float) -> dict:
+def _shape(m8: NDArray[np.uint8], level: float, dist: NDArray[np.float32] | None = None) -> dict:
     """Area, width (4 x mean inner distance: a long band of width w has mean distance w / 4),
-    length and elongation of a mask in pixels; ``_dist`` is its distance transform."""
-    area = float(m8.sum())
-    dist = cv2.distanceTransform(np.pad(m8, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    length and elongation of a mask in pixels; ``_dist`` is its distance transform (`dist`, if given)."""
+    area = float(cv2.countNonZero(m8))
+    if dist is None:
+        dist = _inner_distance(m8)
     width = 4.0 * float(dist[m8 > 0].mean()) if area else 0.0
     return dict(area_px=area, width_px=width, length_px=area / max(width, 1.0),
                 elongation=area / max(width, 1.0) ** 2, level=level, _dist=dist)
 
 
 def _features(mask: NDArray[np.bool_], d: NDArray, s: NDArray, bgu: NDArray, level: float,
-              shape_ok=None) -> dict:
+              shape_ok=None, pre=None) -> dict:
     """Shape and appearance features of one full-resolution candidate mask (pixels).
 
     ``shape_ok(features) -> bool``, when given, is called on the shape
-    features first; appearance features are skipped (``shape_only``) if it fails.
+    features first; appearance features are skipped (``shape_only``) if it
+    fails. ``pre``, when given, is the mask's ``(inner distance, ridge,
+    median ridge distance or None)`` (`NirSegmenter._split`).
+    The arrays may be any window holding the mask at least `_HP_RADIUS` + 1
+    pixels from its edges (or touching only the edges of the whole image).
     """
-    m8 = mask.astype(np.uint8)
-    shape = _shape(m8, level)
+    m8 = mask.view(np.uint8)
+    shape = _shape(m8, level, None if pre is None else pre[0])
     dist = shape.pop("_dist")
     if shape_ok is not None and not shape_ok(shape):
         return dict(shape, shape_only=True)
-    ridge = (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8))) & (dist > 1.0)
+    ridge = _ridge(dist) if pre is None else pre[1]
     wv = 2.0 * dist[ridge]
     core = dist > 2.0
-    inner = d[core] if core.sum() > 10 else d[mask]
-    bgl = max(float(np.median(bgu[mask])), 1.0)
-    hp = s - cv2.GaussianBlur(s, (0, 0), 3.0)
-    texture = float(np.std(hp[core]) / bgl) if core.sum() > 10 else 0.0
-    gm = np.hypot(cv2.Sobel(s, cv2.CV_32F, 1, 0), cv2.Sobel(s, cv2.CV_32F, 0, 1)) / 8.0
-    edge = (m8 - cv2.erode(m8, np.ones((3, 3), np.uint8))) > 0
-    sharp = float(np.median(gm[edge]) / max(bgl * float(np.median(inner)), 1.0))
+    n_core = cv2.countNonZero(core.view(np.uint8))
+    inner = d[core] if n_core > 10 else d[mask]
+    bgl = max(float(_median(bgu[mask])), 1.0)
+    texture = float(np.std(s[core] - cv2.GaussianBlur(s, (0, 0), 3.0)[core]) / bgl) if n_core > 10 else 0.0
+    edge = cv2.subtract(m8, cv2.erode(m8, _SQUARE3)).view(bool)
+    gm = np.hypot(cv2.Sobel(s, cv2.CV_32F, 1, 0)[edge], cv2.Sobel(s, cv2.CV_32F, 0, 1)[edge]) / 8.0
+    sharp = float(_median(gm) / max(bgl * float(_median(inner)), 1.0))
     wcv = float(np.std(wv) / max(np.mean(wv), 1e-6)) if wv.size > 3 else 1.0
-    half = float(np.median(dist[ridge])) if ridge.any() else 1.0
+    if pre is not None and pre[2] is not None:
+        half = pre[2]
+    else:
+        half = float(_median(dist[ridge])) if wv.size else 1.0
     rim = mask & (dist <= max(1.5, 0.35 * half))
     centre = dist >= max(1.5, 0.6 * half)
-    shading = float(d[rim].mean() - d[centre].mean()) if rim.any() and centre.any() else 0.0
-    return dict(shape, median_darkness=float(np.median(d[mask])), darkness_std=float(np.std(inner)),
+    shading = (float(d[rim].mean() - d[centre].mean())
+               if cv2.countNonZero(rim.view(np.uint8)) and cv2.countNonZero(centre.view(np.uint8)) else 0.0)
+    return dict(shape, median_darkness=float(_median(d[mask])), darkness_std=float(np.std(inner)),
                 texture=texture, edge_sharpness=sharp, width_cv=wcv, shading=shading)
 
 
