@@ -17,7 +17,8 @@ crop), and what it leaves besides the main skeleton path (the longest
 end-to-end path): *branches* (side branches that end in an end point) and
 *spurs* (those shorter than the local body width, 2 x the distance transform
 at the point where they leave the path), summed over the crops, plus how many
-crops still hold a 2x2 block. Times exclude the first (JIT) call.
+crops still hold a 2x2 block; then the time of the whole ``strike_point``
+(default config) per crop, for scale. Times exclude the first (JIT) call.
 
 Run: ``.venv/bin/python benchmarks/bench_thinning.py [--n 40] [--repeat 7]``
 """
@@ -36,6 +37,7 @@ from scipy import ndimage
 from skimage.morphology import skeletonize
 
 from pestloc.skeleton import thin
+from pestloc.strike import strike_point
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -185,6 +187,8 @@ def main() -> None:
         ref = next(r[1] for r in rows if r[0].startswith("skimage"))
         for mname, ms, b, s, blocks in rows:
             print(f"{mname:22s} {ms:10.3f} {ms / ref:10.2f}x {b:9d} {s:6d} {blocks:10d}")
+        print(f"{'strike_point (all)':22s} {time_method(strike_point, masks, args.repeat):10.3f}   "
+              "(thinning + path + ends + width, default StrikeConfig)")
 
 
 if __name__ == "__main__":

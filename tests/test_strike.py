@@ -448,6 +448,92 @@ def test_random_blobs_never_crash(seed, h, w, sigma, fill):
         assert inside(mask, sp.point_xy)
 
 
+# ----------------------------------------------------------------------------- fast paths
+def _graph_path(skel: np.ndarray) -> np.ndarray:
+    """(row, col) of the double-sweep longest path of the sparse graph (the general code)."""
+    from scipy.sparse.csgraph import connected_components
+
+    from pestloc.strike import _longest_path, _skeleton_graph
+    rows, cols, g = _skeleton_graph(skel)
+    _, comp = connected_components(g, directed=False)
+    order = _longest_path(g, np.flatnonzero(comp == np.argmax(np.bincount(comp))))
+    return np.column_stack([rows[order], cols[order]])
+
+
+def _path_skeleton(rc: list[tuple[int, int]], shape=(12, 12)) -> np.ndarray:
+    skel = np.zeros(shape, dtype=bool)
+    skel[tuple(np.array(rc).T)] = True
+    return skel
+
+
+@pytest.mark.parametrize("rc", [
+    [(5, 2), (5, 3), (5, 4), (5, 5), (5, 6)],                        # straight: tie from the end
+    [(5, 2), (5, 3), (4, 4), (5, 5), (5, 6)],                        # raster-first in the middle, tie
+    [(6, 1), (5, 2), (4, 3), (4, 4), (5, 5), (6, 6), (7, 7), (8, 7)],  # no tie, farther end second
+    [(2, 2), (3, 3)], [(2, 2), (2, 3)],                              # two pixels
+    [(8, 1), (7, 2), (6, 3), (5, 4), (4, 4), (3, 4), (2, 5), (1, 6)],
+])
+def test_simple_path_walk_matches_graph_double_sweep(rc):
+    from pestloc.strike import _simple_path
+    skel = _path_skeleton(rc)
+    for k in range(4):  # all turns and a flip: ties and raster order change
+        for s in (np.rot90(skel, k), np.rot90(skel, k)[::-1]):
+            s = np.ascontiguousarray(s)
+            np.testing.assert_array_equal(_simple_path(s), _graph_path(s))
+
+
+def test_simple_path_refuses_branches_loops_and_pieces():
+    from pestloc.strike import _simple_path
+    branch = _path_skeleton([(5, 2), (5, 3), (5, 4), (5, 5), (4, 4), (3, 4)])
+    loop = _path_skeleton([(3, 3), (3, 4), (4, 5), (5, 4), (5, 3), (4, 2)])
+    pieces = _path_skeleton([(2, 2), (2, 3), (2, 4), (8, 2), (8, 3)])
+    single = _path_skeleton([(4, 4)])
+    for skel in (branch, loop, pieces, single):
+        assert _simple_path(skel).shape == (0, 2)
+
+
+def test_simple_path_on_thinned_tubes_matches_graph():
+    from pestloc.skeleton import thin
+    from pestloc.strike import _simple_path
+    rng = np.random.default_rng(3)
+    n_simple = 0
+    for _ in range(25):
+        mask, _ = render_tube_2d(rng, rng.uniform(4, 20), rng.uniform(30, 120))
+        skel = thin(np.pad(mask, 3))
+        rc = _simple_path(skel)
+        if rc.shape[0]:
+            n_simple += 1
+            np.testing.assert_array_equal(rc, _graph_path(skel))
+    assert n_simple >= 15
+
+
+def test_exit_distance_matches_map_coordinates():
+    """The ray march samples the mask as ``map_coordinates(order=1)`` of the float32 mask did."""
+    from scipy import ndimage
+
+    from pestloc.strike import _exit_distance
+    rng = np.random.default_rng(5)
+    mask, _ = render_tube_2d(rng, 12, 80)
+    f = np.pad(mask, 3).astype(np.float32)
+    ys, xs = np.nonzero(f)
+    i = rng.integers(0, xs.size, 200)
+    origins = np.column_stack([xs[i], ys[i]]) + rng.uniform(-0.7, 0.7, (200, 2))
+    ang = rng.uniform(0, 2 * np.pi, 200)
+    dirs = np.column_stack([np.cos(ang), np.sin(ang)])
+    step, max_t = 0.1, 30.0
+    t = np.arange(0.0, max_t + step, step)
+    pts = origins[:, None, :] + t[None, :, None] * dirs[:, None, :]
+    v = ndimage.map_coordinates(f, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1,
+                                mode="constant", cval=0.0).reshape(pts.shape[:-1])
+    below = v < 0.5
+    first = np.where(below.any(axis=1), below.argmax(axis=1), len(t) - 1)
+    k = np.maximum(first, 1)
+    v0, v1 = v[np.arange(len(k)), k - 1], v[np.arange(len(k)), k]
+    frac = np.where(v0 - v1 > 1e-9, (v0 - 0.5) / np.maximum(v0 - v1, 1e-9), 0.0)
+    ref = np.where(first == 0, 0.0, t[k - 1] + np.clip(frac, 0, 1) * step)
+    np.testing.assert_array_equal(_exit_distance(f, origins, dirs, max_t, step), ref)
+
+
 # ----------------------------------------------------------------------------- 2D accuracy
 def _accuracy(n_tubes: int, seed: int, **tube_kwargs) -> dict[str, np.ndarray]:
     """Per-tube errors / true body width, (n, 2) in (x, y), for three comparisons.

@@ -59,6 +59,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.sparse import coo_matrix
@@ -193,10 +194,22 @@ def freeman_chain_code(path_xy: NDArray[np.float64]) -> NDArray[np.int8]:
     steps = np.diff(p, axis=0)
     if steps.size and not (np.all(np.isin(steps, (-1.0, 0.0, 1.0))) and np.all(np.abs(steps).sum(1) > 0)):
         raise ValueError("`path_xy` must step between 8-neighbour pixels")
+    return _chain_code(steps)
+
+
+def _freeman_lut() -> NDArray[np.int8]:
     lut = np.full((3, 3), -1, dtype=np.int8)
     for code, (dx, dy) in enumerate(_FREEMAN_STEPS_XY):
         lut[dx + 1, dy + 1] = code
-    return lut[steps[:, 0].astype(int) + 1, steps[:, 1].astype(int) + 1]
+    return lut
+
+
+_FREEMAN_LUT = _freeman_lut()
+
+
+def _chain_code(steps: NDArray[np.float64]) -> NDArray[np.int8]:
+    """Codes of (N, 2) 8-neighbour steps ``(dx, dy)``, unchecked (a skeleton path's own steps)."""
+    return _FREEMAN_LUT[steps[:, 0].astype(int) + 1, steps[:, 1].astype(int) + 1]
 
 
 def chain_length(codes: NDArray[np.int8]) -> float:
@@ -261,7 +274,7 @@ def midpoint_along(path_xy: NDArray[np.float64],
 
 def _interp_at(p: NDArray[np.float64], cum: NDArray[np.float64], s: float) -> NDArray[np.float64]:
     s = min(max(s, cum[0]), cum[-1])
-    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+    i = min(max(int(np.searchsorted(cum, s, side="right")) - 1, 0), len(cum) - 2)
     seg = cum[i + 1] - cum[i]
     f = (s - cum[i]) / seg if seg > 0 else 0.0
     return p[i] + f * (p[i + 1] - p[i])
@@ -329,7 +342,9 @@ def _curled_path(g, edt_at: NDArray[np.float64]) -> list[int]:
     if core.size < 3:
         return _longest_path(g, np.arange(n))
     tail: list[int] = []
-    attach = [i for i in core if any(not alive[j] for j in adj[i])]
+    # core nodes with a pruned neighbour, in node order
+    dead_nb = np.bincount(np.repeat(np.arange(n), np.diff(g.indptr)), weights=~alive[g.indices], minlength=n)
+    attach = [int(i) for i in core if dead_nb[i] > 0]
     if attach:
         # The longest tree hanging off the core: its root is where the ring closes.
         tree = ~alive
@@ -370,33 +385,137 @@ def _curled_path(g, edt_at: NDArray[np.float64]) -> list[int]:
     return tail + loop
 
 
+@njit(cache=True)
+def _simple_path(skel):
+    """(row, col) pixels of a skeleton that is one simple path (no branch, loop or second
+    component), ordered as the double sweep of :func:`_longest_path` orders them; (0, 2) if it
+    is not one. A larva's skeleton mostly is: walking it skips the sparse graph and Dijkstra."""
+    H, W = skel.shape
+    none = np.zeros((0, 2), np.int64)
+    n = 0
+    n_end = 0
+    r0 = c0 = rf = cf = -1
+    for r in range(H):
+        for c in range(W):
+            if not skel[r, c]:
+                continue
+            if n == 0:
+                rf, cf = r, c  # raster-first pixel: node 0 of the graph, the first sweep's source
+            n += 1
+            deg = 0
+            for dr in range(-1, 2):
+                for dc in range(-1, 2):
+                    rr, cc = r + dr, c + dc
+                    if (dr or dc) and 0 <= rr < H and 0 <= cc < W and skel[rr, cc]:
+                        deg += 1
+            if deg == 0 or deg > 2:
+                return none
+            if deg == 1:
+                n_end += 1
+                if n_end == 1:
+                    r0, c0 = r, c  # the end point first in raster order (lower node id)
+    if n_end != 2:
+        return none
+    out = np.empty((n, 2), np.int64)
+    pr, pc, r, c = -1, -1, r0, c0
+    for i in range(n):
+        out[i, 0], out[i, 1] = r, c
+        if i == n - 1:
+            break
+        found = False
+        for dr in range(-1, 2):
+            for dc in range(-1, 2):
+                rr, cc = r + dr, c + dc
+                if ((dr or dc) and 0 <= rr < H and 0 <= cc < W and skel[rr, cc]
+                        and not (rr == pr and cc == pc)):
+                    nr, nc = rr, cc
+                    found = True
+        if not found:
+            return none  # reached the other end early: a second component
+        pr, pc, r, c = r, c, nr, nc
+    # Double sweep: from the raster-first pixel the farther end (the lower node id on a tie,
+    # distances summed outward as Dijkstra sums them) is where the path starts.
+    k = 0
+    while out[k, 0] != rf or out[k, 1] != cf:
+        k += 1
+    d_lo = 0.0
+    for i in range(k, 0, -1):
+        d_lo += 1.0 if out[i, 0] == out[i - 1, 0] or out[i, 1] == out[i - 1, 1] else SQRT2
+    d_hi = 0.0
+    for i in range(k, n - 1):
+        d_hi += 1.0 if out[i, 0] == out[i + 1, 0] or out[i, 1] == out[i + 1, 1] else SQRT2
+    return out[::-1].copy() if d_hi > d_lo else out
+
+
+def _body_path(skel: NDArray[np.bool_], edt: NDArray[np.float32],
+               curled: bool) -> tuple[NDArray[np.float64], bool]:
+    """Ordered ``(x, y)`` pixels of the body path through ``skel`` and whether it is a bare
+    ring (curled, no tail). A simple path is walked; anything else goes through the graph."""
+    if not curled:
+        rc = _simple_path(skel)
+        if rc.shape[0]:
+            return rc[:, ::-1].astype(float), False
+    rows, cols, g = _skeleton_graph(skel)
+    _, comp = connected_components(g, directed=False)
+    biggest = np.flatnonzero(comp == np.argmax(np.bincount(comp)))
+    if curled:
+        sub = g[biggest][:, biggest]
+        order = [int(biggest[k]) for k in _curled_path(sub, edt[rows, cols].astype(float)[biggest])]
+    else:
+        order = _longest_path(g, biggest)
+    pix = np.column_stack([cols[order], rows[order]]).astype(float)
+    closed = curled and len(order) > 2 and abs(pix[0] - pix[-1]).max() <= 1 and not _has_tail(order, g)
+    return pix, bool(closed)
+
+
 # ----------------------------------------------------------------------------- geometry
-class _Sampler:
-    """Bilinear samples of the (padded) mask at (x, y) points of the padded frame."""
+@njit(cache=True)
+def _bilinear(f, x: float, y: float) -> float:
+    """``map_coordinates(f, [[y], [x]], order=1, mode="constant")`` of a float32 image."""
+    H, W = f.shape
+    if not (0.0 <= y <= H - 1 and 0.0 <= x <= W - 1):
+        return 0.0
+    r, c = int(math.floor(y)), int(math.floor(x))
+    fy, fx = y - r, x - c
+    v = f[r, c] * (1.0 - fy) * (1.0 - fx)
+    if c + 1 < W:
+        v += f[r, c + 1] * (1.0 - fy) * fx
+    if r + 1 < H:
+        v += f[r + 1, c] * fy * (1.0 - fx)
+        if c + 1 < W:
+            v += f[r + 1, c + 1] * fy * fx
+    return v
 
-    def __init__(self, mask: NDArray[np.bool_]):
-        self.f = mask.astype(np.float32)
 
-    def __call__(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
-        return ndimage.map_coordinates(self.f, [xy[..., 1].ravel(), xy[..., 0].ravel()], order=1,
-                                       mode="constant", cval=0.0).reshape(xy.shape[:-1])
-
-
-def _exit_distance(sample: _Sampler, origins: NDArray[np.float64], dirs: NDArray[np.float64],
-                   max_t: float, step: float = 0.1) -> NDArray[np.float64]:
-    """Distance along each ray to where the bilinear mask first drops below 0.5."""
-    t = np.arange(0.0, max_t + step, step)
-    pts = origins[:, None, :] + t[None, :, None] * dirs[:, None, :]
-    v = sample(pts)
-    below = v < 0.5
-    first = np.where(below.any(axis=1), below.argmax(axis=1), len(t) - 1)
-    k = np.maximum(first, 1)
-    v0 = v[np.arange(len(k)), k - 1]
-    v1 = v[np.arange(len(k)), k]
-    frac = np.where(v0 - v1 > 1e-9, (v0 - 0.5) / np.maximum(v0 - v1, 1e-9), 0.0)
-    out = t[k - 1] + np.clip(frac, 0, 1) * step
-    out[first == 0] = 0.0
+@njit(cache=True)
+def _march(f, origins, dirs, t, step):
+    """Ray march of :func:`_exit_distance`, stopping at the first sample below 0.5 (the
+    samples are float32, as map_coordinates returns them for a float32 image)."""
+    out = np.zeros(origins.shape[0])
+    half, eps, step32 = np.float32(0.5), np.float32(1e-9), np.float32(step)
+    for i in range(origins.shape[0]):
+        ox, oy, dx, dy = origins[i, 0], origins[i, 1], dirs[i, 0], dirs[i, 1]
+        v0 = np.float32(_bilinear(f, ox + t[0] * dx, oy + t[0] * dy))
+        if v0 < half:
+            continue  # starts off the mask: 0
+        for k in range(1, t.shape[0]):
+            v1 = np.float32(_bilinear(f, ox + t[k] * dx, oy + t[k] * dy))
+            if v1 < half or k == t.shape[0] - 1:
+                break
+            v0 = v1
+        frac = (v0 - half) / max(v0 - v1, eps) if v0 - v1 > eps else np.float32(0.0)
+        frac = min(max(frac, np.float32(0.0)), np.float32(1.0))
+        out[i] = t[k - 1] + frac * step32
     return out
+
+
+def _exit_distance(f: NDArray[np.float32], origins: NDArray[np.float64], dirs: NDArray[np.float64],
+                   max_t: float, step: float = 0.1) -> NDArray[np.float64]:
+    """Distance along each ray (in ``step`` samples of the bilinear float32 mask ``f``) to where
+    it first drops below 0.5, interpolated between the samples around the crossing."""
+    t = np.arange(0.0, max_t + step, step)
+    return _march(f, np.ascontiguousarray(origins, dtype=float), np.ascontiguousarray(dirs, dtype=float),
+                  t, step)
 
 
 def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -409,14 +528,15 @@ def _interp_many(path: NDArray[np.float64], cum: NDArray[np.float64],
     return np.column_stack([np.interp(s, cum, path[:, k]) for k in range(path.shape[1])])
 
 
-def _cross_chords(sample: _Sampler, path, cum, s_mid: float, width0: float):
+def _cross_chords(sample: NDArray[np.float32], path, cum, s_mid: float, width0: float):
     """Mean lateral offset (along the normal at s_mid), mean width of 9 chords over +-w/2,
     and that normal. The chords are normal to the path (tangent over +-w/2)."""
     h = max(1.0, width0 / 2)
     s = s_mid + np.linspace(-h, h, 9)
     s = s[(s >= cum[0]) & (s <= cum[-1]) | (s == s_mid)]
-    p = _interp_many(path, cum, s)
-    t = _interp_many(path, cum, s + h) - _interp_many(path, cum, s - h)
+    m = len(s)
+    q = _interp_many(path, cum, np.concatenate([s, s + h, s - h]))  # one np.interp per axis
+    p, t = q[:m], q[m:2 * m] - q[2 * m:]
     norm = np.hypot(t[:, 0], t[:, 1])
     t = np.where(norm[:, None] > 0, t / np.maximum(norm, 1e-12)[:, None], [1.0, 0.0])
     nrm = np.column_stack([-t[:, 1], t[:, 0]])
@@ -483,7 +603,8 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
     if _border_touch(mask, touches_border):
         flags.append("truncated")
 
-    pm = np.pad(mask, _PAD)
+    pm = np.zeros((mask.shape[0] + 2 * _PAD, mask.shape[1] + 2 * _PAD), dtype=bool)
+    pm[_PAD:-_PAD, _PAD:-_PAD] = mask  # np.pad costs more than the rest of this block
     pm_in = pm
     edt = cv2.distanceTransform(pm.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     width0 = max(2.0 * float(edt.max()) - 1.0, 1.0)
@@ -502,19 +623,8 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
         flags.append("curled")
 
     skel_p = thin(pm, config.thinning)
-    rows, cols, g = _skeleton_graph(skel_p)
-    _, comp = connected_components(g, directed=False)
-    biggest = np.flatnonzero(comp == np.argmax(np.bincount(comp)))
-    edt_nodes = edt[rows, cols].astype(float)
-    if curled:
-        sub_ids = biggest
-        sub = g[sub_ids][:, sub_ids]
-        order = [int(sub_ids[k]) for k in _curled_path(sub, edt_nodes[sub_ids])]
-    else:
-        order = _longest_path(g, biggest)
-    pix = np.column_stack([cols[order], rows[order]]).astype(float)  # padded frame
-    closed = curled and len(order) > 2 and abs(pix[0] - pix[-1]).max() <= 1 and not _has_tail(order, g)
-    codes = freeman_chain_code(pix) if len(pix) > 1 else np.zeros(0, np.int8)
+    pix, closed = _body_path(skel_p, edt, curled)  # padded frame
+    codes = _chain_code(np.diff(pix, axis=0))
     skel_len = chain_length(codes)
 
     # Arc length: smoothed path (default) or Freeman chain.
@@ -523,7 +633,7 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
         path = ndimage.gaussian_filter1d(pix, sigma, axis=0, mode="wrap" if closed else "nearest")
     else:
         path = pix.copy()
-    sample = _Sampler(pm)
+    sample = pm.astype(np.float32)  # the bilinear mask whose 0.5-crossings are the body's outline
     if config.extend_ends and len(path) >= 2:
         path = _extend_ends(path, sample, width0, extend_start=not curled or not closed,
                             extend_end=not curled)
@@ -532,8 +642,6 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
     total = float(cum[-1])
 
     rule = config.rule
-    mask_pts = np.column_stack(np.nonzero(pm)[::-1]).astype(float)
-    centroid = mask_pts.mean(axis=0)
     if skel_len < config.min_length_over_width * width0 and not curled:
         flags.append("too_small")
         rule = "centroid"
@@ -541,8 +649,9 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
         s_mid = total / 2
         point = _interp_at(path, cum, s_mid) if len(path) >= 2 else path[0].copy()
     else:
+        mask_pts = np.column_stack(np.nonzero(pm)[::-1]).astype(float)
         if rule == "centroid":
-            point = centroid
+            point = mask_pts.mean(axis=0)
         else:
             (cx, cy), _ = cv2.minEnclosingCircle(mask_pts.astype(np.float32))
             point = np.array([cx, cy], dtype=float)
@@ -576,7 +685,7 @@ def _has_tail(order: list[int], g) -> bool:
     return bool(deg[order[0]] == 1)
 
 
-def _extend_ends(path, sample: _Sampler, width0: float, *, extend_start: bool, extend_end: bool):
+def _extend_ends(path, sample: NDArray[np.float32], width0: float, *, extend_start: bool, extend_end: bool):
     seg = np.hypot(*np.diff(path, axis=0).T)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     total = cum[-1]
@@ -602,7 +711,7 @@ def _extend_ends(path, sample: _Sampler, width0: float, *, extend_start: bool, e
     return np.concatenate(out, axis=0)
 
 
-def _small_width(sample: _Sampler, pm: NDArray[np.bool_], point, width0: float) -> float:
+def _small_width(sample: NDArray[np.float32], pm: NDArray[np.bool_], point, width0: float) -> float:
     pts = np.column_stack(np.nonzero(pm)[::-1]).astype(float)
     if len(pts) >= 3:
         _, vec = np.linalg.eigh(np.cov(pts.T))
