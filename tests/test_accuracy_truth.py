@@ -56,7 +56,7 @@ def test_3d_error_with_true_masks(records):
     E = np.array([r["err"] for r in records])
     assert len(E) >= 18
     mean = np.abs(E).mean(axis=0)
-    # measured on these 10 scenes (19 larvae): 0.079 / 0.058 / 0.222 mm, max 3D 0.71 mm
+    # measured on these 10 scenes (19 larvae): 0.061 / 0.052 / 0.178 mm, max 3D 0.71 mm
     assert mean[0] <= 0.15 and mean[1] <= 0.15
     assert mean[2] <= 0.25
     assert np.linalg.norm(E, axis=1).max() <= 1.0

@@ -72,13 +72,19 @@ class LocatorConfig:
     max_window_px: int = 81
     refine_3d: bool = True
     path_samples: int = 9
+    path_inset_widths: float = 0.25         # path samples start this many body widths inside the tips
+    profile_degree: int = 1                 # max degree of the disparity profile along the body
+    profile_select: bool = True             # profile degree by leave-one-out error (see _fit_profile)
+    whole_depth_model: bool = True          # whole-mask matches: composition model of their depth
+    whole_surface_weight: float = 0.3       # weight of the body's top in a whole-mask match (_whole_offset_radii)
+    profile_blend: bool = True              # blend silhouette matches into the profile by sin^2 (aperture)
     depth_correction: str = "radius"        # "radius" | "none"
     hole_check: bool = True
     hole_depth_mm: float = 6.0              # a candidate this far behind its leaf is a hole
     row_search_px: int = 1
     drift_threshold_px: float = 0.5
     sigma_2d_px: float = 0.35               # 1-sigma of the 2D strike point (image plane)
-    depth_model_sigma: float = 0.25         # 1-sigma of the surface-depth model, in body radii
+    depth_model_sigma: float = 0.2          # 1-sigma of the surface-depth model, in body radii
 
     def __post_init__(self) -> None:
         z0, z1 = self.depth_range_mm
@@ -252,12 +258,15 @@ class Locator:
         path = tgt.path_xy
         t = time.perf_counter()
         use_path = cfg.refine_3d and path is not None and len(path) >= 4 and "curled" not in tgt.flags
-        s_path = idx = None
+        s_path = s_samp = None
         pts = [p2d]
         if use_path:
             s_path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-            idx = np.linspace(0, len(path) - 1, cfg.path_samples).round().astype(int)
-            pts.extend(path[idx])
+            # the tips are the rounded caps, not the tube: a template there hangs half off the body and
+            # its match is biased by up to a pixel, which bends the profile's ends
+            inset = min(cfg.path_inset_widths * tgt.body_width_px, 0.25 * s_path[-1])
+            s_samp = np.linspace(inset, s_path[-1] - inset, cfg.path_samples)
+            pts.extend(np.column_stack([np.interp(s_samp, s_path, path[:, k]) for k in range(2)]))
         pts = np.asarray(pts, float)
         pts_rect = rig.rectify_points(pts, "left")
         # one rectified crop of each image serves every pass of this target (leaf probes included)
@@ -283,8 +292,19 @@ class Locator:
         fit = None
         if use_path:
             k0 = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
-            s_all = np.concatenate([[s_path[k0]], s_path[idx]])
-            fit = _fit_profile(s_all[valid], d[valid], sig[valid])
+            s_all = np.concatenate([[s_path[k0]], s_samp])
+            if cfg.profile_blend:
+                t_m = time.perf_counter()
+                d, whole = self._blend_silhouette(tgt, grey_l, grey_r, pts_rect, win, d, is_core, whole, roi)
+                dt = time.perf_counter() - t_m
+                timings["match"] += 1e3 * dt
+                t += dt
+            fit = _fit_profile(s_all[valid], d[valid], sig[valid], max_degree=cfg.profile_degree, robust=True,
+                               select=cfg.profile_select)
+            # the reference that tells mismatched samples from good ones follows the profile's bends
+            # (a straight one would let samples cross its 1 px gate as the scene moves by a hair)
+            gate = fit if cfg.profile_degree >= 2 else _fit_profile(s_all[valid], d[valid], sig[valid],
+                                                                    max_degree=2, robust=True)
             if valid.mean() < cfg.min_matched_fraction:
                 # most of the body finds no match in the right view (hidden there, or mismatched):
                 # the profile would be an extrapolation from a piece of the body
@@ -307,7 +327,7 @@ class Locator:
             if cfg.core_along_body:
                 t_m = time.perf_counter()
                 d_strike, sig_d = self._depth_along_body(tgt, grey_l, grey_r, pts_rect, win, s_all, s_mid,
-                                                         d_strike, sig_d, roi, fit, whole)
+                                                         d_strike, sig_d, roi, gate, whole)
                 dt = time.perf_counter() - t_m
                 timings["match"] += 1e3 * dt
                 t += dt  # not counted again under "triangulate"
@@ -396,23 +416,45 @@ class Locator:
         b = self.match_rect(grey_l, grey_r, pts_rect[1:], win, row_search_px=0, **kw)
         return _concat(a, b)
 
-    def _to_centreline(self, pts_rect, d, r_px, is_core):
+    def _to_centreline(self, pts_rect, d, r_px, is_core, *, whole: bool = True):
         """Disparities of the centreline behind each sample.
 
         A core match sees the body surface facing the camera: the centreline
         lies one radius (plus ``core_depth_bias`` radii) farther along the
-        viewing ray. A silhouette match already sees the centreline's depth.
+        viewing ray. A whole-mask match (``~is_core``, when ``whole``) sees
+        a mix: the silhouette's edges at the centreline's depth, the margin's
+        leaf one radius below it, the body's top above it
+        (``_whole_offset_radii``).
         """
         rig = self.rig
         out = d.copy()
-        if not is_core.any():
+        off = np.where(is_core, 1.0 + self.config.core_depth_bias,
+                       -self._whole_offset_radii(2.0 * r_px) if whole and self.config.whole_depth_model else 0.0)
+        sel = (off != 0) & np.isfinite(d)
+        if not sel.any():
             return out
-        P = triangulate(pts_rect[is_core], d[is_core], rig)
+        P = triangulate(pts_rect[sel], d[sel], rig)
         dist = np.linalg.norm(P, axis=1)
         r_mm = r_px * P[:, 2] / rig.calibration.left.fx
-        scale = (dist + r_mm * (1.0 + self.config.core_depth_bias)) / dist
-        out[is_core] = d[is_core] / scale
+        scale = (dist + r_mm * off[sel]) / dist
+        out[sel] = d[sel] / scale
         return out
+
+    def _whole_offset_radii(self, width_px: float) -> float:
+        """Depth of a whole-mask match behind the centreline, in body radii (a template-composition model).
+
+        The template is the mask grown by a margin of ``m`` px: a share
+        ``2m / (w + 2m)`` of it is leaf, one radius below the centreline,
+        and ``w / (w + 2m)`` is body, whose top lies on average ``pi/4``
+        radii above it; the body's share counts with the weight
+        ``whole_surface_weight`` (its shading and texture correlate less
+        than the contrast of the silhouette and the leaf). Thin bodies are
+        mostly margin and come out too deep, thick ones too shallow, unless
+        this is removed.
+        """
+        m = float(self.config.mask_margin_px)
+        w = max(float(width_px), 1.0)
+        return (2 * m - self.config.whole_surface_weight * (np.pi / 4) * w) / (w + 2 * m)
 
     def _refine_3d(self, path, s_path, fit):
         """3D arc-length midpoint of the skeleton path.
@@ -443,6 +485,35 @@ class Locator:
                 tangent = (b - a) / np.linalg.norm(b - a)
         d_mid, sd_mid = fit(np.array([s_mid]))
         return p_mid, float(d_mid[0]), float(sd_mid[0]), length, tangent, s_mid
+
+    def _row_alignment(self, path) -> tuple[NDArray, float]:
+        """The body's end-to-end direction (rectified) and cos^2 of its angle to the epipolar lines."""
+        ends = self.rig.rectify_points(path[[0, -1]], "left")
+        t = ends[1] - ends[0]
+        n2 = float(t @ t)
+        return t, (float(t[1 if self.rig.vertical else 0] ** 2 / n2) if n2 > 0 else 1.0)
+
+    def _blend_silhouette(self, tgt, grey_l, grey_r, pts_rect, win, d, is_core, whole, roi):
+        """Blend the whole-mask (silhouette) disparities into the core ones by sin^2 of the body's angle.
+
+        The core's texture bands run across the body: on a body across the
+        rows they lie along the epipolar lines and tell little about the
+        disparity (the aperture problem), so a core profile there comes out
+        too flat; the silhouette's lateral edges carry what the bands lack.
+        Same weights as the strike point's own depth (``_depth_along_body``).
+        Returns the blended disparities and the whole-mask matches (reused).
+        """
+        _, c2 = self._row_alignment(tgt.path_xy)
+        if c2 >= 0.95 or not is_core.any():
+            return d, whole
+        if whole is None or len(whole.valid) != len(pts_rect):
+            whole = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, roi=roi)
+        dw = self._to_centreline(pts_rect, np.asarray(whole.disparity_px, float), tgt.body_width_px / 2.0,
+                                 np.zeros(len(pts_rect), bool))
+        both = is_core & np.asarray(whole.valid, bool) & np.isfinite(dw) & (np.abs(dw - d) <= 1.0)
+        out = d.copy()
+        out[both] = c2 * d[both] + (1.0 - c2) * dw[both]
+        return out, whole
 
     def _plausible_length(self, length_mm, length_px, d) -> bool:
         """A 3D body length between its image length at that depth and twice it (slopes up to 60 deg)."""
@@ -480,11 +551,7 @@ class Locator:
         more than a pixel.
         """
         cfg, rig = self.config, self.rig
-        path = tgt.path_xy
-        ends = rig.rectify_points(path[[0, -1]], "left")
-        t = ends[1] - ends[0]
-        n2 = float(t @ t)
-        c2 = float(t[1 if rig.vertical else 0] ** 2 / n2) if n2 > 0 else 1.0
+        t, c2 = self._row_alignment(tgt.path_xy)
         erode = max(1, int(round(cfg.core_fraction * tgt.body_width_px / 2)))
         inner = np.ones(len(pts_rect), bool)
         if len(pts_rect) > 4:
@@ -494,14 +561,17 @@ class Locator:
                               along_dir_xy=t, roi=roi, min_score=cfg.along_min_score)
         ok = np.asarray(res.valid, bool) & inner
         if ok.sum() >= 3:
-            d = self._to_centreline(pts_rect, np.asarray(res.disparity_px, float), tgt.body_width_px / 2.0, ok)
+            d = self._to_centreline(pts_rect, np.asarray(res.disparity_px, float), tgt.body_width_px / 2.0, ok,
+                                    whole=False)
             est.append((c2, d, res, ok))
         if c2 < 0.95 and cfg.whole_blend:              # a weight under 0.05 is not worth a pass
             if whole is None or len(whole.valid) != len(pts_rect):
                 whole = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, roi=roi)
             okw = np.asarray(whole.valid, bool) & inner
             if okw.sum() >= 3:
-                est.append((1.0 - c2, np.asarray(whole.disparity_px, float), whole, okw))
+                dw = self._to_centreline(pts_rect, np.asarray(whole.disparity_px, float), tgt.body_width_px / 2.0,
+                                         np.zeros(len(pts_rect), bool))
+                est.append((1.0 - c2, dw, whole, okw))
         ref = fit_ref(s_all)[0] if fit_ref is not None else None
         vals = []
         for wgt, d, r, ok in est:
@@ -609,25 +679,34 @@ def _merge(a, b, take_b):
     return type(a)(**kw)
 
 
-def _fit_profile(s, d, sigma, *, max_degree: int = 2):
+def _fit_profile(s, d, sigma, *, max_degree: int = 2, robust: bool = False, select: bool = False):
     """Weighted polynomial fit of disparity along the arc length, with one outlier pass.
 
     Returns ``f(s) -> (d, sigma_d)`` or None when fewer than 3 samples.
     The degree is at most ``max_degree`` and at most ``n - 2``; ``sigma_d``
     comes from the fit's covariance, scaled up by the residuals when they
     exceed the per-sample sigmas. (Normal equations of at most 3 unknowns,
-    solved directly: this runs several times per target.)
+    solved directly: this runs several times per target.) ``robust``:
+    first drop the samples far from the least-median line (runs of
+    mismatches). ``select``: a lower degree unless the higher one predicts
+    left-out samples clearly better (a quadratic through 9 noisy samples
+    mostly fits their noise, which bends the profile's ends).
     """
     s, d, sigma = (np.asarray(v, float) for v in (s, d, sigma))
     ok = np.isfinite(d) & np.isfinite(s)
     s, d, sigma = s[ok], d[ok], np.maximum(sigma[ok], 0.02)
     if len(s) < 3:
         return None
+    if robust:
+        keep = _line_inliers(s, d)
+        s, d, sigma = s[keep], d[keep], sigma[keep]
+        if len(s) < 3:
+            return None
     scale = max(float(np.ptp(s)), 1.0)
     centre = float(np.mean(s))
 
-    def solve(s, d, sigma):
-        deg = int(min(max_degree, len(s) - 2))
+    def solve(s, d, sigma, deg=max_degree):
+        deg = int(min(deg, len(s) - 2))
         A = np.vander((s - centre) / scale, deg + 1)
         W = 1.0 / sigma ** 2
         N = (A * W[:, None]).T @ A
@@ -646,6 +725,12 @@ def _fit_profile(s, d, sigma, *, max_degree: int = 2):
             break
         s, d, sigma = s[~bad], d[~bad], sigma[~bad]
     deg, A, W, cov, coef, resid = solve(s, d, sigma)
+    if select:
+        while deg >= 2 and len(s) >= deg + 4:
+            low = solve(s, d, sigma, deg - 1)
+            if _loo_error(A, W, cov, resid) < _SELECT_GAIN * _loo_error(low[1], low[2], low[3], low[5]):
+                break
+            deg, A, W, cov, coef, resid = low
     dof = len(s) - deg - 1
     chi2 = float(np.sum(resid ** 2 * W)) / dof if dof > 0 else 1.0
     cov = cov * max(chi2, 1.0)
@@ -654,6 +739,41 @@ def _fit_profile(s, d, sigma, *, max_degree: int = 2):
         B = np.vander((np.asarray(x, float) - centre) / scale, deg + 1)
         return B @ coef, np.sqrt(np.einsum("ij,jk,ik->i", B, cov, B))
     return f
+
+
+_SELECT_GAIN = 0.6   # the higher degree must cut the leave-one-out error by 20 %
+
+
+def _loo_error(A, W, cov, resid) -> float:
+    """Weighted mean squared leave-one-out residual of a weighted least-squares fit (hat-matrix form)."""
+    h = np.einsum("ij,jk,ik->i", A, cov, A) * W
+    e = resid / np.maximum(1.0 - h, 1e-6)
+    return float(np.sum(W * e ** 2) / np.sum(W))
+
+
+def _line_inliers(s, d, *, min_threshold_px: float = 1.5) -> NDArray[np.bool_]:
+    """Samples consistent with the least-median-of-squares line through two of them.
+
+    A least-squares fit is pulled by a run of mismatched samples (a piece
+    of the body matched to the wrong place) enough that its residuals no
+    longer single them out; the line with the smallest median residual
+    over all sample pairs is not, as long as most samples are right.
+    """
+    n = len(s)
+    if n < 5:
+        return np.ones(n, bool)
+    i, j = np.triu_indices(n, 1)
+    ds = s[j] - s[i]
+    ok = np.abs(ds) > 1e-9
+    i, j, ds = i[ok], j[ok], ds[ok]
+    if not len(i):
+        return np.ones(n, bool)
+    slope = (d[j] - d[i]) / ds
+    r = np.abs(d[None, :] - (d[i][:, None] + slope[:, None] * (s[None, :] - s[i][:, None])))
+    med = np.median(r, axis=1)
+    k = int(np.argmin(med))
+    thr = max(3.0 * 1.4826 * float(med[k]), min_threshold_px)
+    return r[k] <= thr
 
 
 def fire_decision(tgt: Target, cfg: LocatorConfig) -> bool:
