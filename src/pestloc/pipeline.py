@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -550,7 +550,7 @@ class Locator:
         ``d_ref`` when neither has 3 samples or both disagree with it by
         more than a pixel.
         """
-        cfg, rig = self.config, self.rig
+        cfg = self.config
         t, c2 = self._row_alignment(tgt.path_xy)
         erode = max(1, int(round(cfg.core_fraction * tgt.body_width_px / 2)))
         inner = np.ones(len(pts_rect), bool)
