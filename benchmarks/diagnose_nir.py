@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_segmentation import _evaluate, _load_or_make, _result  # noqa: E402
+from bench_segmentation import _load_or_make, _result  # noqa: E402
 
 FLAGS = ("overlapping", "occluded", "under_leaf", "truncated", "curled", "across_leaf_edge")
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import warnings
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import cv2
 import numpy as np
