@@ -73,6 +73,7 @@ class LocatorConfig:
     refine_3d: bool = True
     path_samples: int = 9
     path_inset_widths: float = 0.25         # path samples start this many body widths inside the tips
+    profile_at_template_centre: bool = True  # a sample's disparity belongs where its template's body is
     profile_degree: int = 1                 # max degree of the disparity profile along the body
     profile_select: bool = True             # profile degree by leave-one-out error (see _fit_profile)
     whole_depth_model: bool = True          # whole-mask matches: composition model of their depth
@@ -293,6 +294,11 @@ class Locator:
         if use_path:
             k0 = int(np.argmin(np.sum((path - p2d) ** 2, axis=1)))
             s_all = np.concatenate([[s_path[k0]], s_samp])
+            if cfg.profile_at_template_centre:
+                # a match measures the disparity where its template's body pixels are, on average: near a
+                # tip the window hangs over the end and its body pixels sit inward of the sample point
+                h = 0.5 * win
+                s_all = 0.5 * (np.maximum(s_all - h, 0.0) + np.minimum(s_all + h, s_path[-1]))
             if cfg.profile_blend:
                 t_m = time.perf_counter()
                 d, whole = self._blend_silhouette(tgt, grey_l, grey_r, pts_rect, win, d, is_core, whole, roi)
