@@ -15,6 +15,9 @@ ROI 1400x1000 at (800, 500), n_larvae=3):
 * ``tune``   seeds 2000-2099 (the set the methods were tuned on)
 * ``report`` seeds 3000-3199 (reported, >= 300 unflagged larvae)
 * ``ci``     seeds 4000-4011 (tests/test_accuracy_truth.py)
+* ``lock``   seeds 6000-6599 (~900 larvae: enough per tenth of a pixel for the
+  pixel-locking bins, whose means carry about 0.15 px / sqrt(n) of each
+  larva's own depth error; rendering them takes ~40 min on 2 cores, once)
 
 Usage::
 
@@ -27,6 +30,7 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +41,7 @@ SEED_SETS = {
     "tune": list(range(2000, 2100)),
     "report": list(range(3000, 3200)),
     "ci": list(range(4000, 4012)),
+    "lock": list(range(6000, 6600)),
 }
 BANDS = ((0.75, 1.25), (1.25, 1.75), (1.75, 2.25))
 
@@ -97,7 +102,7 @@ def _match_gt(t, labels, gts):
 
 def evaluate(seeds, *, cache: Path | None = Path("/tmp/acc_cache"), config=None, progress: bool = False) -> dict:
     """Locate every larva of the scenes with its true mask; per-larva records of the unflagged ones."""
-    from pestloc.pipeline import Locator, LocatorConfig
+    from pestloc.pipeline import BLOCKING_FLAGS, Locator, LocatorConfig
     from pestloc.rectification import StereoRig
     from pestloc.segmentation.base import instances_from_labels
     rig = StereoRig.from_calibration(calibration())
@@ -116,7 +121,8 @@ def evaluate(seeds, *, cache: Path | None = Path("/tmp/acc_cache"), config=None,
             g = _match_gt(t, labels, gts)
             if g is None or g["flags"]:
                 continue
-            if t.xyz_mm is None:
+            if t.xyz_mm is None or BLOCKING_FLAGS & set(t.flags):
+                # not located, or located with a flag that says not to trust it (fire is off)
                 pipeline_flagged.append({"seed": seed, "id": g["id"], "flags": list(t.flags)})
                 continue
             X = np.asarray(g["strike_point_mm"], float)
@@ -154,6 +160,7 @@ def summarise(ev: dict) -> dict:
         bins.append((int(m.sum()), float(de[m].mean()) if m.any() else float("nan")))
     return {
         "n": len(rows), "n_gt_unflagged": ev["n_gt_unflagged"], "n_not_located": len(ev["pipeline_flagged"]),
+        "flag_counts": dict(Counter(f for r in ev["pipeline_flagged"] for f in r["flags"])),
         "mean_abs": np.abs(E).mean(axis=0), "max_abs": np.abs(E).max(axis=0), "mean_signed": E.mean(axis=0),
         "max_3d": float(n3.max()), "n_over_1mm": int((n3 > 1.0).sum()),
         "over_1mm": [dict(r, err3=float(e)) for r, e in zip(rows, n3) if e > 1.0],
@@ -169,7 +176,7 @@ def summarise(ev: dict) -> dict:
 def report(s: dict, *, geometry: bool = True) -> str:
     f3 = lambda v: " / ".join(f"{x:.3f}" for x in v)  # noqa: E731
     out = [f"unflagged larvae located: {s['n']} (ground truth unflagged: {s['n_gt_unflagged']}, "
-           f"not located: {s['n_not_located']})",
+           f"not located or flagged by the pipeline: {s['n_not_located']} {s['flag_counts']})",
            f"mean |dX| / |dY| / |dZ| mm : {f3(s['mean_abs'])}",
            f"max  |dX| / |dY| / |dZ| mm : {f3(s['max_abs'])}",
            f"signed mean X / Y / Z mm   : {f3(s['mean_signed'])}",

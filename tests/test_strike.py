@@ -619,3 +619,22 @@ def test_accuracy_projected_tubes_fast():
 def test_accuracy_projected_tubes_300():
     err = _accuracy(300, seed=2024)
     _check_accuracy(err)
+
+
+@pytest.mark.parametrize("thickness", [8, 14, 24])
+def test_end_width_ratios_tell_a_cut_end_from_a_rounded_one(thickness):
+    """A capsule's rounded ends are narrow 0.15 widths in; an end cut straight (a leaf edge over it) is not."""
+    import cv2
+    from pestloc.strike import end_width_ratios
+    m = np.zeros((60, 200), np.uint8)
+    cv2.line(m, (30, 30), (170, 30), 1, thickness)
+    m = m.astype(bool)
+    sp = strike_point(m)
+    r = end_width_ratios(m, sp.path_xy, sp.body_width_px)
+    assert max(r) < 0.8, r
+    m[:, 150:] = False                               # cut the right end straight
+    sp = strike_point(m)
+    r = end_width_ratios(m, sp.path_xy, sp.body_width_px)
+    right = r[0] if sp.path_xy[0, 0] > sp.path_xy[-1, 0] else r[1]
+    left = r[1] if sp.path_xy[0, 0] > sp.path_xy[-1, 0] else r[0]
+    assert right > 0.9 and left < 0.8, r

@@ -38,7 +38,7 @@ from .roi_matching import RoiMatcher
 from .segmentation import Segmenter
 from .segmentation import get as get_segmenter
 from .segmentation.base import ScaleHint
-from .strike import StrikeConfig, midpoint_along, strike_point
+from .strike import StrikeConfig, end_width_ratios, midpoint_along, strike_point
 from .triangulation import project_points, triangulate
 from .types import Instance
 
@@ -66,7 +66,9 @@ class LocatorConfig:
     core_depth_bias: float = 0.0            # core matches sit this many radii below the top surface
     along_min_score: float = 0.5            # min ZNCC of the along-body (derivative) matches
     whole_blend: bool = True                # blend the whole-mask match in by sin^2 of the body's angle to the rows
-    min_matched_fraction: float = 0.5       # fewer matched path samples than this share: low_match
+    min_matched_fraction: float = 0.65      # fewer matched path samples than this share: low_match
+    cut_end_ratio: float = 0.85             # an end this wide (share of the width) 0.15 widths in: occluded
+    max_profile_rms_px: float = 0.7         # profile residuals above this RMS (not a body on a leaf): low_match
     max_refine_shift: float = 0.35          # 3D midpoint farther than this many body widths from the 2D one: keep 2D
     min_window_px: int = 15
     max_window_px: int = 81
@@ -224,6 +226,8 @@ class Locator:
             tgt.flags.extend(sp.flags)
             if "fragmented" in sp.flags:  # the mask is cut: the visible piece's middle is not the larva's
                 tgt.flags.append("occluded")
+            elif self._cut_end(inst.mask, sp):
+                tgt.flags.append("occluded")
             if not np.all(np.isfinite(sp.point_xy)):
                 tgt.flags.append("no_strike_point")
                 targets.append(tgt)
@@ -246,6 +250,21 @@ class Locator:
         timings["total"] = total
         return Detections(rig.image_size_wh, targets, warnings, {k: round(v, 3) for k, v in timings.items()},
                           rejected)
+
+    def _cut_end(self, mask, sp) -> bool:
+        """An end of the body cut straight (a leaf edge lying over it), not rounded like a larva's.
+
+        The midpoint of what is visible is then not the larva's: on 911
+        generated larvae without ground-truth flags, the ~1 % with an end
+        this blunt held half of the strike points off by more than 0.15
+        body widths. Ends cut by the image border are ``truncated`` already.
+        """
+        cfg = self.config
+        if cfg.cut_end_ratio <= 0 or sp.path_xy is None or len(sp.path_xy) < 3 \
+                or {"curled", "truncated", "too_small"} & set(sp.flags):
+            return False
+        ratios = end_width_ratios(mask, sp.path_xy, sp.body_width_px)
+        return bool(np.nanmax(ratios) > cfg.cut_end_ratio) if np.isfinite(ratios).any() else False
 
     def _window_for(self, width_px: float) -> int:
         cfg = self.config
@@ -311,9 +330,11 @@ class Locator:
             # (a straight one would let samples cross its 1 px gate as the scene moves by a hair)
             gate = fit if cfg.profile_degree >= 2 else _fit_profile(s_all[valid], d[valid], sig[valid],
                                                                     max_degree=2, robust=True)
-            if valid.mean() < cfg.min_matched_fraction:
-                # most of the body finds no match in the right view (hidden there, or mismatched):
-                # the profile would be an extrapolation from a piece of the body
+            if valid.mean() < cfg.min_matched_fraction or (fit is not None and fit.rms > cfg.max_profile_rms_px):
+                # a third of the body finds no match in the right view (hidden there, or mismatched), or
+                # the matches scatter far more than a smooth body allows: the profile would be an
+                # extrapolation from a piece of the body, or noise (on 911 generated larvae: 1.4 % of
+                # them, with twice the median 3D error and 3 of the 5 above 1 mm)
                 tgt.flags.append("low_match")
                 tgt.left_px = np.asarray(p2d, float)
                 timings["triangulate"] += _ms(t)
@@ -743,7 +764,8 @@ def _fit_profile(s, d, sigma, *, max_degree: int = 2, robust: bool = False, sele
 
     def f(x):
         B = np.vander((np.asarray(x, float) - centre) / scale, deg + 1)
-        return B @ coef, np.sqrt(np.einsum("ij,jk,ik->i", B, cov, B))
+        return B @ coef, np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", B, cov, B), 0.0))
+    f.rms = float(np.sqrt(np.mean(resid ** 2)))   # residual RMS of the samples kept (px)
     return f
 
 

@@ -675,6 +675,45 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
                          skeleton_length_px=skel_len, rule=rule)
 
 
+def end_width_ratios(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.float64], width_px: float, *,
+                     depth: float = 0.15) -> tuple[float, float]:
+    """Width across the body ``depth`` body widths inside each end of the path, over the body width.
+
+    A larva's ends are rounded: ``depth`` = 0.15 widths inside the tip, a
+    hemispherical cap is ``2 sqrt(0.3 - 0.09)`` = 0.71 widths wide. An end
+    cut straight by something lying over it (a leaf edge) is still about
+    one width wide there. ``path_xy`` is the (end-extended) path of
+    :func:`strike_point`, in the crop's coordinates.
+
+    Examples
+    --------
+    >>> import cv2
+    >>> capsule = np.zeros((30, 90), np.uint8); _ = cv2.line(capsule, (15, 15), (75, 15), 1, 12)
+    >>> sp = strike_point(capsule.astype(bool))
+    >>> [round(r, 1) for r in end_width_ratios(capsule.astype(bool), sp.path_xy, sp.body_width_px)]
+    [0.6, 0.6]
+    >>> bar = np.zeros((30, 90), bool); bar[9:21, 10:80] = True             # flat ends
+    >>> sp = strike_point(bar)
+    >>> [round(r, 1) for r in end_width_ratios(bar, sp.path_xy, sp.body_width_px)]
+    [1.0, 1.0]
+    """
+    path = np.asarray(path_xy, float) + _PAD
+    if len(path) < 3 or not width_px > 0:
+        return (float("nan"), float("nan"))
+    f = np.zeros((mask_crop.shape[0] + 2 * _PAD, mask_crop.shape[1] + 2 * _PAD), np.float32)
+    f[_PAD:-_PAD, _PAD:-_PAD] = mask_crop
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    a = min(depth * width_px, 0.25 * cum[-1])
+    out = []
+    for s_in, step in ((a, 1.0), (cum[-1] - a, -1.0)):
+        q = _interp_at(path, cum, s_in)
+        t = _unit(_interp_at(path, cum, s_in + step) - q)
+        n = np.array([-t[1], t[0]])
+        d = _exit_distance(f, np.array([q, q]), np.array([n, -n]), 2 * width_px + 6)
+        out.append(float(d.sum()) / width_px)
+    return (out[0], out[1])
+
+
 def _on_mask(mask: NDArray[np.bool_], point_xy) -> bool:
     x, y = (int(round(float(v))) for v in point_xy)
     return bool(0 <= y < mask.shape[0] and 0 <= x < mask.shape[1] and mask[y, x])
