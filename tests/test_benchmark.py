@@ -69,7 +69,7 @@ def test_stages_and_reference(scenes):
 
 def test_baselines(scenes):
     b = bm.bench_baselines(scenes, CFG)
-    assert set(b["segmenters"]) == {"nir", "otsu"}
+    assert set(b["segmenters"]) == {"nir", "otsu", "maskrcnn"}
     assert _finite_positive(b["segmenters"]["otsu"]["timings_ms"]["total"]["median"])
     sg = b["sgbm"]
     assert sg["n_gt"] == 2 and _finite_positive(sg["sgbm_ms"]["median"])
@@ -82,7 +82,8 @@ def test_baselines(scenes):
     assert {"pestloc improved (ours)", "skimage skeletonize", "cv2.ximgproc ZHANGSUEN"} <= set(th["methods"])
     assert all(_finite_positive(v["median_ms_per_mask"]) for v in th["methods"].values())
     assert th["methods"]["pestloc improved (ours)"]["ratio_to_ours"] == pytest.approx(1.0)
-    assert "skipped" in b["learned"] or "torch" in b["learned"]
+    assert "segment_ms" in b["learned"]["onnx"], b["learned"]
+    assert "maskrcnn" in b["segmenters"]
 
 
 def test_sgbm_matcher_covers_the_disparity_range(scenes):

@@ -345,7 +345,7 @@ def bench_baselines(scenes: list[BenchScene], cfg: BenchConfig, *, memo: dict | 
                     progress=_null_progress) -> dict[str, Any]:
     """Otsu segmenter, SGBM depth at the strike points, thinning methods, learned segmenter."""
     out: dict[str, Any] = {}
-    per = {seg: run_segmenter(scenes, cfg, seg, memo=memo, progress=progress) for seg in ("nir", "otsu")}
+    per = {seg: run_segmenter(scenes, cfg, seg, memo=memo, progress=progress) for seg in ("nir", "otsu", "maskrcnn")}
     out["segmenters"] = {k: {"timings_ms": v["timings_ms"], "accuracy": _no_per_target(v["accuracy"])}
                          for k, v in per.items()}
     out["sgbm"] = bench_sgbm(scenes, per["nir"]["accuracy"], cfg, progress=progress)
@@ -480,24 +480,36 @@ def bench_thinning(masks: list[np.ndarray], *, repeats: int = 3, progress=_null_
     return out
 
 
-def bench_learned(scene: BenchScene) -> dict[str, Any]:
-    """torch vs ONNX Runtime for the learned segmenter, when both and the backend are installed."""
-    missing = [m for m in ("torch", "onnxruntime") if importlib.util.find_spec(m) is None]
-    if missing:
-        return {"skipped": f"not installed: {', '.join(missing)}"}
-    if importlib.util.find_spec("pestloc.segmentation.maskrcnn") is None:
-        return {"skipped": "pestloc.segmentation.maskrcnn (the learned segmenter) is not available"}
-    from .segmentation import get
+def bench_learned(scene: BenchScene, checkpoint: str | None = None) -> dict[str, Any]:
+    """torch vs ONNX Runtime for the learned segmenter on one frame (torch only with a checkpoint).
+
+    The shipped model is an ONNX file; its torch checkpoint is not part of
+    the package, so the torch side runs only when ``checkpoint`` (a
+    ``pestloc train`` checkpoint) is given, e.g. by benchmarks/bench_maskrcnn.py.
+    """
+    from .segmentation.base import ScaleHint
+    from .segmentation.maskrcnn import MaskRcnnSegmenter
+    fx = scene.calib.left.fx
+    scale = ScaleHint(fx, (400.0, 600.0))
+    makers = {"onnx": lambda: MaskRcnnSegmenter(scale=scale)}
+    if checkpoint is not None and importlib.util.find_spec("torch") is not None:
+        def _torch():
+            from .learn.model import TorchRunner, load_checkpoint
+            model, mcfg, _ = load_checkpoint(checkpoint)
+            return MaskRcnnSegmenter(runner=TorchRunner(model, mcfg), in_channels=mcfg.in_channels, scale=scale)
+        makers["torch"] = _torch
     out: dict[str, Any] = {}
-    for runtime in ("torch", "onnx"):
+    for runtime, make in makers.items():
         try:
-            seg = get("maskrcnn", runtime=runtime)
+            seg = make()
             seg.segment(scene.left)
             t = time.perf_counter()
             seg.segment(scene.left)
             out[runtime] = {"segment_ms": 1e3 * (time.perf_counter() - t)}
-        except Exception as e:  # no weights, no exported model, another constructor
+        except Exception as e:  # no model file, a broken install
             out[runtime] = {"skipped": f"{type(e).__name__}: {e}"[:200]}
+    if "torch" not in makers:
+        out["torch"] = {"skipped": "no torch checkpoint given (benchmarks/bench_maskrcnn.py --checkpoint)"}
     if "segment_ms" in out.get("torch", {}) and "segment_ms" in out.get("onnx", {}):
         out["ratio_onnx_to_torch"] = out["onnx"]["segment_ms"] / out["torch"]["segment_ms"]
     return out
