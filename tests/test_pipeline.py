@@ -168,3 +168,59 @@ def test_robot_frame(scenes):
     np.testing.assert_allclose(t.xyz_robot_mm, t.xyz_mm + [10.0, -20.0, 5.0])
     with pytest.raises(ValueError, match="rigid"):
         Locator(loc.rig, segmenter="nir", robot_from_camera=np.ones((4, 4)))
+
+
+def test_profile_fit_ignores_a_run_of_mismatches():
+    """Two neighbouring samples matched 5 px off pull a least-squares line; the least-median guard drops them."""
+    from pestloc.pipeline import _fit_profile
+    s = np.linspace(0, 80, 9)
+    d = 250.0 + 0.02 * s
+    bad = d.copy()
+    bad[6:8] -= 5.0
+    sig = np.full(9, 0.1)
+    plain = _fit_profile(s, bad, sig, max_degree=1)
+    robust = _fit_profile(s, bad, sig, max_degree=1, robust=True)
+    x = np.array([0.0, 40.0, 80.0])
+    assert np.abs(plain(x)[0] - (250.0 + 0.02 * x)).max() > 0.3
+    assert np.abs(robust(x)[0] - (250.0 + 0.02 * x)).max() < 1e-6
+    assert robust.rms < 1e-6
+
+
+def test_profile_degree_chosen_by_leave_one_out():
+    """A clear bend keeps the quadratic; noise on a straight profile does not buy one."""
+    from pestloc.pipeline import _fit_profile
+    rng = np.random.default_rng(0)
+    s = np.linspace(0, 100, 10)
+    sig = np.full(10, 0.05)
+    bent = 250.0 + 1e-3 * (s - 50.0) ** 2            # 2.5 px higher at the ends than in the middle
+    f = _fit_profile(s, bent, sig, max_degree=2, select=True)
+    assert abs(f(np.array([50.0]))[0][0] - 250.0) < 0.05
+    straight = 250.0 + 0.01 * s + rng.normal(0, 0.05, 10)
+    f = _fit_profile(s, straight, sig, max_degree=2, select=True)
+    mid = f(np.array([0.0, 50.0, 100.0]))[0]
+    assert abs(mid[0] - 2 * mid[1] + mid[2]) < 1e-9     # no curvature left: degree 1
+
+
+def test_whole_mask_depth_model_changes_sign_with_width():
+    """Thin bodies are mostly margin (leaf, deeper); thick ones mostly top surface (nearer)."""
+    from pestloc.pipeline import Locator, LocatorConfig
+    loc = Locator.__new__(Locator)
+    loc.config = LocatorConfig()
+    m, g = loc.config.mask_margin_px, loc.config.whole_surface_weight
+    assert loc._whole_offset_radii(6.0) > 0 > loc._whole_offset_radii(28.0)
+    w0 = 2 * m / (g * np.pi / 4)                       # where the two shares balance
+    assert abs(loc._whole_offset_radii(w0)) < 1e-12
+
+
+def test_cut_end_flags_a_body_cut_straight():
+    """A body end cut straight (a leaf edge over it) makes the target `occluded`; rounded ends do not."""
+    import cv2
+    from pestloc.strike import strike_point
+    loc = Locator(StereoRig.from_calibration(default_calibration(rng=0)), segmenter="nir")
+    m = np.zeros((60, 200), np.uint8)
+    cv2.line(m, (30, 30), (170, 30), 1, 12)
+    m = m.astype(bool)
+    assert not loc._cut_end(m, strike_point(m))
+    m[:, 150:] = False
+    assert loc._cut_end(m, strike_point(m))
+    assert "occluded" in BLOCKING_FLAGS
