@@ -115,7 +115,7 @@ class NirConfig:
     split_step: float = 1.15              # big low-res components: threshold raised by this factor
     split_steps: int = 0                  # at most this many times (0: off, big components are dropped)
     split_refine_ratio: float = 1.0       # a split seed is refined with at least this share of its threshold
-    max_width_cv: float = 0.3             # width variation along the ridge of the mask
+    max_width_cv: float = 0.2             # width variation along the ridge of the mask (larvae <= 0.16 on the tuning seeds)
     min_edge_sharpness: float = 0.19      # boundary gradient / contrast (shadows are soft)
     scale: ScaleHint = field(default_factory=ScaleHint)
 
