@@ -67,7 +67,7 @@ class LocatorConfig:
     along_min_score: float = 0.5            # min ZNCC of the along-body (derivative) matches
     whole_blend: bool = True                # blend the whole-mask match in by sin^2 of the body's angle to the rows
     min_matched_fraction: float = 0.65      # fewer matched path samples than this share: low_match
-    cut_end_ratio: float = 0.85             # an end this wide (share of the width) 0.15 widths in: occluded
+    cut_end_ratio: float = 0.95             # an end this wide (share of the width) 0.15 widths in: occluded
     max_profile_rms_px: float = 0.7         # profile residuals above this RMS (not a body on a leaf): low_match
     max_refine_shift: float = 0.35          # 3D midpoint farther than this many body widths from the 2D one: keep 2D
     min_window_px: int = 15
@@ -254,10 +254,12 @@ class Locator:
     def _cut_end(self, mask, sp) -> bool:
         """An end of the body cut straight (a leaf edge lying over it), not rounded like a larva's.
 
-        The midpoint of what is visible is then not the larva's: on 911
-        generated larvae without ground-truth flags, the ~1 % with an end
-        this blunt held half of the strike points off by more than 0.15
-        body widths. Ends cut by the image border are ``truncated`` already.
+        The midpoint of what is visible is then not the larva's. The
+        threshold is high: segmenter masks have blunter ends than true ones
+        (with `nir` masks 8 of 100 targets pass 0.85, 2 pass 0.95), and on
+        the true masks of 932 generated larvae 0.85 flagged 6 more than
+        0.95 with no accuracy gain. Ends cut by the image border are
+        ``truncated`` already.
         """
         cfg = self.config
         if cfg.cut_end_ratio <= 0 or sp.path_xy is None or len(sp.path_xy) < 3 \
