@@ -93,11 +93,7 @@ def larva_geometry(seed: int) -> list[dict]:
 
 
 def _match_gt(t, labels, gts):
-    x0, y0 = t.instance.offset_xy
-    h, w = t.instance.mask.shape
-    ids = labels[y0:y0 + h, x0:x0 + w][t.instance.mask]
-    ids = ids[ids > 0]
-    return gts.get(int(np.bincount(ids).argmax())) if ids.size else None
+    return gts.get(t.instance.majority_label(labels))
 
 
 def evaluate(seeds, *, cache: Path | None = Path("/tmp/acc_cache"), config=None, progress: bool = False) -> dict:

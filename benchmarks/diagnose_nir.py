@@ -34,14 +34,6 @@ from bench_segmentation import _load_or_make, _result  # noqa: E402
 FLAGS = ("overlapping", "occluded", "under_leaf", "truncated", "curled", "across_leaf_edge")
 
 
-def _full_mask(inst, shape):
-    m = np.zeros(shape, bool)
-    x0, y0 = inst.offset_xy
-    h, w = inst.mask.shape
-    m[y0:y0 + h, x0:x0 + w] = inst.mask
-    return m
-
-
 def _box_hits(mask, box):
     x, y, w, h = (int(v) for v in box)
     return bool(mask[max(y, 0):y + h, max(x, 0):x + w].any())
@@ -68,7 +60,7 @@ def diagnose(scenes, seg, *, verbose=True):
         cands = diag.segment(sc["left"])
         feats = diag.last_features
         shape = sc["inst"].shape
-        masks = [_full_mask(c, shape) for c in cands]
+        masks = [c.full_mask(shape) for c in cands]
         for lv in todo:
             g = sc["inst"] == lv["id"]
             ga = int(g.sum())

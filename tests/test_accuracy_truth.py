@@ -19,11 +19,7 @@ BANDS = ((0.75, 1.25), (1.25, 1.75), (1.75, 2.25))
 
 
 def _gt_of(t, labels, gts):
-    x0, y0 = t.instance.offset_xy
-    h, w = t.instance.mask.shape
-    ids = labels[y0:y0 + h, x0:x0 + w][t.instance.mask]
-    ids = ids[ids > 0]
-    return gts.get(int(np.bincount(ids).argmax())) if ids.size else None
+    return gts.get(t.instance.majority_label(labels))
 
 
 @pytest.fixture(scope="module")

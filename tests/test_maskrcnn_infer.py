@@ -52,15 +52,6 @@ def test_pad_crop_pads_to_multiples():
     assert np.array_equal(p[:93, :70], img[7:100, 5:75])
 
 
-def full_mask(inst, shape_hw):
-    """An instance's mask placed in a full image."""
-    full = np.zeros(shape_hw, bool)
-    x0, y0 = inst.offset_xy
-    h, w = inst.mask.shape
-    full[y0:y0 + h, x0:x0 + w] = inst.mask
-    return full
-
-
 def roi_sample(mask, box, M):
     """What torchvision's mask targets hold: `mask` sampled at the M x M cell centres of `box`
     in pixel-index coordinates (roi_align, aligned=False, one sample per cell)."""
@@ -95,7 +86,7 @@ def test_segmenter_pastes_masks_at_the_right_place(refine):
     seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=refine))
     out = seg.segment(img)
     assert len(out) == 1
-    full, truth = full_mask(out[0], img.shape), img < 120
+    full, truth = out[0].full_mask(img.shape[:2]), img < 120
     iou = (full & truth).sum() / (full | truth).sum()
     assert iou > 0.97
     assert seg.last_stats["crops"] == 1 and seg.runner.calls == 1
@@ -119,7 +110,7 @@ def test_a_thin_diagonal_body_pastes_back_onto_itself():
     seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
     out = seg.segment(img)
     assert len(out) == 1
-    full, truth = full_mask(out[0], img.shape), img < 120
+    full, truth = out[0].full_mask(img.shape[:2]), img < 120
     # measured 0.893 (the 56x56 grid over a 210x220 box is 3.8 px a cell); half a pixel off gave 0.731
     assert (full & truth).sum() / (full | truth).sum() > 0.85
 
@@ -153,7 +144,7 @@ def test_shipped_model_segments_generated_larvae():
         gt = [sc.left_instances == k for k in np.unique(sc.left_instances)[1:]]
         used = set()
         for inst in found:
-            full = full_mask(inst, sc.left.shape)
+            full = inst.full_mask(sc.left.shape[:2])
             ious = [(full & g).sum() / (full | g).sum() if k not in used else 0.0 for k, g in enumerate(gt)]
             k = int(np.argmax(ious)) if ious else -1
             if k >= 0 and ious[k] >= 0.5:

@@ -22,10 +22,7 @@ def _errors(scenes, locator):
         det = locator.locate(s.left, s.right, instances=instances_from_labels(s.left_instances))
         gts = {g["id"]: g for g in s.gt["larvae"]}
         for t in det.targets:
-            x0, y0 = t.instance.offset_xy
-            h, w = t.instance.mask.shape
-            ids = s.left_instances[y0:y0 + h, x0:x0 + w][t.instance.mask]
-            g = gts[int(np.bincount(ids[ids > 0]).argmax())]
+            g = gts[t.instance.majority_label(s.left_instances)]
             if g["flags"]:
                 continue
             if t.xyz_mm is None:                       # the pipeline's own verdict: counted by the caller

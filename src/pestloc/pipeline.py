@@ -572,7 +572,7 @@ class Locator:
           the angle; a body along the rows shows only its rounded tips,
           which sit closer to the camera than the centreline.
 
-        Each is fitted along the body's interior (the two tip samples are
+        Each is fitted along the body's interior (the two end samples are
         left out; samples more than 1 px from the plain core profile
         ``fit_ref`` are mismatches and dropped too) and read at ``s_mid``; the two are blended with weights
         ``cos^2`` and ``sin^2`` (see docs/pipeline.md). Falls back to
@@ -584,7 +584,7 @@ class Locator:
         erode = max(1, int(round(cfg.core_fraction * tgt.body_width_px / 2)))
         inner = np.ones(len(pts_rect), bool)
         if len(pts_rect) > 4:
-            inner[1] = inner[-1] = False                # the tips (path ends) are caps, not the tube
+            inner[1] = inner[-1] = False                # the end samples: their windows still reach over the caps
         est = []
         res = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, erode_px=erode,
                               along_dir_xy=t, roi=roi, min_score=cfg.along_min_score)

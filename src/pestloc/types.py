@@ -147,6 +147,19 @@ class Instance:
             out[ya:yb, xa:xb] = self.mask[ya - y0:yb - y0, xa - x0:xb - x0]
         return out
 
+    def majority_label(self, labels: NDArray[np.integer]) -> int:
+        """The nonzero id of an instance map (``labels``, full image) under most of the mask; 0 if none.
+
+        >>> lab = np.zeros((4, 6), np.int32); lab[1:3, 1:5] = 7
+        >>> Instance(np.ones((2, 3), bool), (2, 1)).majority_label(lab)
+        7
+        """
+        x0, y0 = self.offset_xy
+        h, w = self.mask.shape
+        ids = labels[y0:y0 + h, x0:x0 + w][self.mask]
+        ids = ids[ids > 0]
+        return int(np.bincount(ids).argmax()) if ids.size else 0
+
     @staticmethod
     def from_full_mask(mask: NDArray[np.bool_], *, score: float = 1.0, label: str = "larva",
                        pad_px: int = 0) -> "Instance":
