@@ -23,7 +23,7 @@ import math
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from pestloc.strike import StrikeConfig, StrikePoint2D, freeman_chain_code, midpoint_along, strike_point
@@ -434,6 +434,7 @@ def test_fragmented_uses_largest_component():
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), h=st.integers(3, 50), w=st.integers(3, 70),
        sigma=st.floats(1.0, 4.0), fill=st.floats(0.05, 0.6))
+@example(seed=287, h=3, w=56, sigma=2.0, fill=0.34375)   # midpoint on the edge of a one-pixel gap
 def test_random_blobs_never_crash(seed, h, w, sigma, fill):
     from scipy import ndimage
     rng = np.random.default_rng(seed)

@@ -715,8 +715,14 @@ def end_width_ratios(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.float64],
 
 
 def _on_mask(mask: NDArray[np.bool_], point_xy) -> bool:
-    x, y = (int(round(float(v))) for v in point_xy)
-    return bool(0 <= y < mask.shape[0] and 0 <= x < mask.shape[1] and mask[y, x])
+    """The pixel holding the point is on the mask; a point on a pixel edge needs both pixels there.
+
+    (Rounding a tie picks either side, depending on the convention and on the
+    padding offset, so a point between a body pixel and a gap is not on the body.)
+    """
+    xs, ys = ({math.floor(v + 0.5), math.ceil(v - 0.5)} for v in map(float, point_xy))
+    H, W = mask.shape
+    return all(0 <= y < H and 0 <= x < W and mask[y, x] for x in xs for y in ys)
 
 
 def _has_tail(order: list[int], g) -> bool:
