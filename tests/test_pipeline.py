@@ -221,3 +221,18 @@ def test_cut_end_flags_a_body_cut_straight():
     m[:, 150:] = False
     assert loc._cut_end(m, strike_point(m))
     assert "occluded" in BLOCKING_FLAGS
+
+
+def test_cut_end_flags_an_oblique_cut():
+    """A leaf edge crossing the end at 40 degrees leaves a narrow tip (the width test misses it); the
+    straight edge across the body does not escape the span test, and turning that test off shows it."""
+    import cv2
+    from pestloc.strike import strike_point
+    rig = StereoRig.from_calibration(default_calibration(rng=0))
+    m = np.zeros((80, 240), np.uint8)
+    cv2.line(m, (30, 40), (200, 40), 1, 14)
+    yy, xx = np.mgrid[:80, :240]
+    m = m.astype(bool) & ((xx - 160) < np.tan(np.radians(40)) * (yy - 40))
+    sp = strike_point(m)
+    assert Locator(rig, segmenter="nir")._cut_end(m, sp)
+    assert not Locator(rig, segmenter="nir", config=LocatorConfig(cut_edge_span=0))._cut_end(m, sp)

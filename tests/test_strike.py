@@ -639,3 +639,33 @@ def test_end_width_ratios_tell_a_cut_end_from_a_rounded_one(thickness):
     right = r[0] if sp.path_xy[0, 0] > sp.path_xy[-1, 0] else r[1]
     left = r[1] if sp.path_xy[0, 0] > sp.path_xy[-1, 0] else r[0]
     assert right > 0.9 and left < 0.8, r
+
+
+@pytest.mark.parametrize("thickness", [8, 14, 24])
+@pytest.mark.parametrize("angle_deg", [0, 20, 35, 45])
+def test_end_cut_spans_see_an_oblique_cut(thickness, angle_deg):
+    """A straight edge closing an end across the body (a leaf edge at any angle) spans about one width;
+    a rounded cap's straightest piece spans well under it. Oblique cuts escape the width test."""
+    import cv2
+    from pestloc.strike import end_cut_spans
+    m = np.zeros((80, 240), np.uint8)
+    cv2.line(m, (30, 40), (200, 40), 1, thickness)
+    m = m.astype(bool)
+    sp = strike_point(m)
+    spans = end_cut_spans(m, sp.path_xy, sp.body_width_px)
+    assert max(spans) < 0.6, spans
+    yy, xx = np.mgrid[:80, :240]
+    m &= (xx - 160) < np.tan(np.radians(angle_deg)) * (yy - 40)   # cut the right end along a tilted line
+    sp = strike_point(m)
+    spans = end_cut_spans(m, sp.path_xy, sp.body_width_px)
+    right_first = sp.path_xy[0, 0] > sp.path_xy[-1, 0]
+    right, left = (spans[0], spans[1]) if right_first else (spans[1], spans[0])
+    assert right > 0.75 and left < 0.6, spans
+
+
+def test_end_cut_spans_degenerate_input():
+    from pestloc.strike import end_cut_spans
+    m = np.zeros((20, 20), bool)
+    m[5:15, 5:15] = True
+    assert all(np.isnan(end_cut_spans(m, np.zeros((2, 2)), 5.0)))
+    assert all(np.isnan(end_cut_spans(m, np.array([[5.0, 10], [10, 10], [14, 10]]), 0.0)))

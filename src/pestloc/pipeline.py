@@ -38,7 +38,7 @@ from .roi_matching import RoiMatcher
 from .segmentation import Segmenter
 from .segmentation import get as get_segmenter
 from .segmentation.base import ScaleHint
-from .strike import StrikeConfig, end_width_ratios, midpoint_along, strike_point
+from .strike import StrikeConfig, end_cut_spans, end_width_ratios, midpoint_along, strike_point
 from .triangulation import project_points, triangulate
 from .types import Instance
 
@@ -68,6 +68,7 @@ class LocatorConfig:
     whole_blend: bool = True                # blend the whole-mask match in by sin^2 of the body's angle to the rows
     min_matched_fraction: float = 0.65      # fewer matched path samples than this share: low_match
     cut_end_ratio: float = 0.95             # an end this wide (share of the width) 0.15 widths in: occluded
+    cut_edge_span: float = 0.7              # an end closed by a straight edge this long across the body: occluded
     max_profile_rms_px: float = 0.7         # profile residuals above this RMS (not a body on a leaf): low_match
     max_refine_shift: float = 0.35          # 3D midpoint farther than this many body widths from the 2D one: keep 2D
     min_window_px: int = 15
@@ -252,21 +253,35 @@ class Locator:
                           rejected)
 
     def _cut_end(self, mask, sp) -> bool:
-        """An end of the body cut straight (a leaf edge lying over it), not rounded like a larva's.
+        """An end of the body cut by a straight edge (a leaf edge lying over it), not rounded like a larva's.
 
-        The midpoint of what is visible is then not the larva's. The
-        threshold is high: segmenter masks have blunter ends than true ones
-        (with `nir` masks 8 of 100 targets pass 0.85, 2 pass 0.95), and on
-        the true masks of 932 generated larvae 0.85 flagged 6 more than
-        0.95 with no accuracy gain. Ends cut by the image border are
-        ``truncated`` already.
+        The midpoint of what is visible is then not the larva's. Two
+        measures of the end (:mod:`pestloc.strike`): the width 0.15 widths
+        inside the tip (``end_width_ratios`` > ``cut_end_ratio``: a square
+        cut) and the span across the body of a straight edge closing the
+        end (``end_cut_spans`` >= ``cut_edge_span``: a cut at any angle, whose
+        width just inside the tip is small). Both thresholds are high
+        because segmenter masks have blunter ends than true ones: of the 135
+        ``nir`` targets on unflagged tuning larvae, 1 passes 0.95 (8 of 100
+        passed 0.85) and 3 reach a span of 0.7 (masks that take in the
+        shadow along one side). On the true masks of the 1405 unflagged
+        larvae of the tune, report and lock seeds a span of 0.7 flags 7,
+        each 1-9 % hidden under a leaf edge (the generator flags only < 90 %
+        visible; docs/pipeline.md).
+        Ends cut by the image border are ``truncated`` already.
         """
         cfg = self.config
-        if cfg.cut_end_ratio <= 0 or sp.path_xy is None or len(sp.path_xy) < 3 \
-                or {"curled", "truncated", "too_small"} & set(sp.flags):
+        if sp.path_xy is None or len(sp.path_xy) < 3 or {"curled", "truncated", "too_small"} & set(sp.flags):
             return False
-        ratios = end_width_ratios(mask, sp.path_xy, sp.body_width_px)
-        return bool(np.nanmax(ratios) > cfg.cut_end_ratio) if np.isfinite(ratios).any() else False
+        if cfg.cut_end_ratio > 0:
+            ratios = end_width_ratios(mask, sp.path_xy, sp.body_width_px)
+            if np.isfinite(ratios).any() and np.nanmax(ratios) > cfg.cut_end_ratio:
+                return True
+        if cfg.cut_edge_span > 0:
+            spans = end_cut_spans(mask, sp.path_xy, sp.body_width_px)
+            if np.isfinite(spans).any() and np.nanmax(spans) >= cfg.cut_edge_span:
+                return True
+        return False
 
     def _window_for(self, width_px: float) -> int:
         cfg = self.config

@@ -67,8 +67,8 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from .skeleton import THIN_METHODS, _as_mask, thin
 
-__all__ = ["RULES", "StrikeConfig", "StrikePoint2D", "chain_length", "freeman_chain_code",
-           "midpoint_along", "strike_point"]
+__all__ = ["RULES", "StrikeConfig", "StrikePoint2D", "chain_length", "end_cut_spans", "end_width_ratios",
+           "freeman_chain_code", "midpoint_along", "strike_point"]
 
 RULES = ("skeleton_midpoint", "min_enclosing_circle", "centroid")
 _ARCLENGTHS = ("smoothed", "freeman")
@@ -711,6 +711,82 @@ def end_width_ratios(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.float64],
         n = np.array([-t[1], t[0]])
         d = _exit_distance(f, np.array([q, q]), np.array([n, -n]), 2 * width_px + 6)
         out.append(float(d.sum()) / width_px)
+    return (out[0], out[1])
+
+
+def end_cut_spans(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.float64], width_px: float, *,
+                  tolerance_px: float = 0.6, min_angle_deg: float = 30.0, max_turn_deg: float = 20.0,
+                  reach: float = 1.5) -> tuple[float, float]:
+    """Span across the body of the longest straight edge that closes each end of the mask, in body widths.
+
+    A larva's end is a rounded cap: a straight piece of its outline (within
+    ``tolerance_px``) is a chord of about ``2 sqrt(2 r tol)``, a third to a
+    half of the width. An end cut by a leaf edge lying over it is closed by
+    a straight line from one side of the body to the other, at any angle:
+    its span across the body is about one width. The outline is simplified
+    by Douglas-Peucker (``cv2.approxPolyDP``, ``tolerance_px``); an edge
+    counts when it runs at least ``min_angle_deg`` off the body's axis (not
+    a side) and lies within ``reach`` widths of the tip; consecutive such
+    edges turning by less than ``max_turn_deg`` count as one (the
+    simplification may split a digitised oblique line). Unlike
+    :func:`end_width_ratios`, which measures the width just inside the tip,
+    this sees oblique cuts, whose width there is small.
+
+    Examples
+    --------
+    >>> import cv2
+    >>> capsule = np.zeros((30, 90), np.uint8); _ = cv2.line(capsule, (15, 15), (75, 15), 1, 12)
+    >>> sp = strike_point(capsule.astype(bool))
+    >>> [round(v, 1) for v in end_cut_spans(capsule.astype(bool), sp.path_xy, sp.body_width_px)]
+    [0.2, 0.2]
+    >>> cut = capsule.astype(bool) & (np.arange(90)[None, :] < 60 + 0.5 * np.arange(30)[:, None])  # oblique
+    >>> sp = strike_point(cut)
+    >>> sorted(round(v, 1) for v in end_cut_spans(cut, sp.path_xy, sp.body_width_px))
+    [0.2, 0.9]
+    >>> [round(v, 1) for v in end_width_ratios(cut, sp.path_xy, sp.body_width_px)]  # not seen there
+    [0.7, 0.6]
+    """
+    path = np.asarray(path_xy, float)
+    if len(path) < 3 or not width_px > 0:
+        return (float("nan"), float("nan"))
+    cs, _ = cv2.findContours(np.pad(mask_crop.astype(np.uint8), 1), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cs:
+        return (float("nan"), float("nan"))
+    outline = max(cs, key=len)[:, 0, :].astype(np.float64) - 1.0
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    # the body's axis 1-2 widths inside the tip: the skeleton's last stretch bends toward a cut's acute
+    # corner; farther in, a curved body's axis no longer points at its end (an S-shaped larva's side
+    # would then pass for a cut)
+    near, far = min(width_px, 0.3 * cum[-1]), min(2.0 * width_px, 0.5 * cum[-1])
+    cos_max = math.cos(math.radians(min_angle_deg))
+    cos_half = math.cos(math.radians(0.5 * min_angle_deg))
+    cos_turn = math.cos(math.radians(max_turn_deg))
+    out = []
+    for tip, s_near, s_far in ((path[0], near, far), (path[-1], cum[-1] - near, cum[-1] - far)):
+        axis = _unit(_interp_at(path, cum, s_near) - _interp_at(path, cum, s_far))
+        across = np.array([-axis[1], axis[0]])
+        # start the outline at its point farthest from this tip, so that no edge of the end is split there
+        k0 = int(np.argmax(np.sum((outline - tip) ** 2, axis=1)))
+        poly = cv2.approxPolyDP(np.roll(outline, -k0, axis=0).astype(np.float32)[:, None, :],
+                                tolerance_px, True)[:, 0, :].astype(np.float64)
+        e = np.diff(poly, axis=0)               # open chain: the closing edge is far from this tip
+        length = np.hypot(*e.T)
+        ok = (length > 1e-9) & (np.abs(e @ axis) <= cos_half * np.maximum(length, 1e-9)) & \
+            (np.minimum((poly[:-1] - tip) @ axis, (poly[1:] - tip) @ axis) >= -reach * width_px)
+        # runs of edges that turn by less than max_turn_deg count as one (a digitised oblique line is a
+        # staircase that Douglas-Peucker may split into pieces a few degrees apart; a cap's edges turn by
+        # 45 degrees or more); a run must run min_angle_deg off the axis as a whole
+        best, run = 0.0, np.zeros(2)
+        for i in range(len(e)):
+            if not ok[i]:
+                run = np.zeros(2)
+                continue
+            if i > 0 and ok[i - 1] and e[i] @ e[i - 1] < cos_turn * length[i] * length[i - 1]:
+                run = np.zeros(2)
+            run = run + e[i]
+            if abs(float(run @ axis)) <= cos_max * float(np.hypot(*run)):
+                best = max(best, abs(float(run @ across)))
+        out.append(best / width_px)
     return (out[0], out[1])
 
 
