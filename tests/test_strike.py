@@ -447,6 +447,10 @@ def test_random_blobs_never_crash(seed, h, w, sigma, fill):
     assert np.all(np.diff(sp.arclength_px) >= 0)
     if sp.rule == "skeleton_midpoint":  # curled or not, the point is on the body
         assert inside(mask, sp.point_xy)
+    from pestloc.strike import end_cut_spans, end_width_ratios
+    for v in end_cut_spans(mask, sp.path_xy, sp.body_width_px) + end_width_ratios(mask, sp.path_xy,
+                                                                                  sp.body_width_px):
+        assert np.isnan(v) or v >= 0
 
 
 # ----------------------------------------------------------------------------- fast paths
