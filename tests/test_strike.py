@@ -626,6 +626,11 @@ def test_accuracy_projected_tubes_300():
     _check_accuracy(err)
 
 
+def _right_left(values, path_xy):
+    """Per-end values of a horizontal body, as (right end, left end) whichever end its path starts at."""
+    return (values[0], values[1]) if path_xy[0, 0] > path_xy[-1, 0] else (values[1], values[0])
+
+
 @pytest.mark.parametrize("thickness", [8, 14, 24])
 def test_end_width_ratios_tell_a_cut_end_from_a_rounded_one(thickness):
     """A capsule's rounded ends are narrow 0.15 widths in; an end cut straight (a leaf edge over it) is not."""
@@ -640,8 +645,7 @@ def test_end_width_ratios_tell_a_cut_end_from_a_rounded_one(thickness):
     m[:, 150:] = False                               # cut the right end straight
     sp = strike_point(m)
     r = end_width_ratios(m, sp.path_xy, sp.body_width_px)
-    right = r[0] if sp.path_xy[0, 0] > sp.path_xy[-1, 0] else r[1]
-    left = r[1] if sp.path_xy[0, 0] > sp.path_xy[-1, 0] else r[0]
+    right, left = _right_left(r, sp.path_xy)
     assert right > 0.9 and left < 0.8, r
 
 
@@ -662,8 +666,7 @@ def test_end_cut_spans_see_an_oblique_cut(thickness, angle_deg):
     m &= (xx - 160) < np.tan(np.radians(angle_deg)) * (yy - 40)   # cut the right end along a tilted line
     sp = strike_point(m)
     spans = end_cut_spans(m, sp.path_xy, sp.body_width_px)
-    right_first = sp.path_xy[0, 0] > sp.path_xy[-1, 0]
-    right, left = (spans[0], spans[1]) if right_first else (spans[1], spans[0])
+    right, left = _right_left(spans, sp.path_xy)
     assert right > 0.75 and left < 0.6, spans
 
 
