@@ -22,6 +22,7 @@ ROI 1400x1000 at (800, 500), n_larvae=3):
 Usage::
 
     nice -n 19 .venv/bin/python benchmarks/accuracy_truth.py --set report
+    nice -n 19 .venv/bin/python benchmarks/accuracy_truth.py --set report --centroid   # vs centroid matching
 """
 
 from __future__ import annotations
@@ -69,6 +70,21 @@ def load_scene(seed: int, cache: Path | None):
     return s.left, s.right, s.left_instances, s.gt
 
 
+def load_right_instances(seed: int, cache: Path | None):
+    """The right view's instance labels of a scene (cached apart: the main cache predates them)."""
+    f = None if cache is None else Path(cache) / f"default_{ROI[2]}x{ROI[3]}_n{N_LARVAE}_{seed}_right.npz"
+    if f is not None and f.exists():
+        return np.load(f)["right_instances"]
+    from pestloc.synthetic import PRESETS, default_calibration, make_scene
+    s = make_scene(PRESETS["default"], calib=default_calibration(rng=0), roi=ROI, rng=seed, n_larvae=N_LARVAE)
+    if f is not None:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, right_instances=s.right_instances)
+        tmp.replace(f)
+    return s.right_instances
+
+
 def larva_geometry(seed: int) -> list[dict]:
     """Leaf slope (deg, leaf normal vs the left camera's axis) and layout case of each larva of a scene.
 
@@ -96,8 +112,12 @@ def _match_gt(t, labels, gts):
     return gts.get(t.instance.majority_label(labels))
 
 
-def evaluate(seeds, *, cache: Path | None = Path("/tmp/acc_cache"), config=None, progress: bool = False) -> dict:
-    """Locate every larva of the scenes with its true mask; per-larva records of the unflagged ones."""
+def evaluate(seeds, *, cache: Path | None = Path("/tmp/acc_cache"), config=None, progress: bool = False,
+             centroid: bool = False) -> dict:
+    """Locate every larva of the scenes with its true mask; per-larva records of the unflagged ones.
+
+    ``centroid``: also pass the right view's true instances (centroid pairs).
+    """
     from pestloc.pipeline import BLOCKING_FLAGS, Locator, LocatorConfig
     from pestloc.rectification import StereoRig
     from pestloc.segmentation.base import instances_from_labels
@@ -110,8 +130,9 @@ def evaluate(seeds, *, cache: Path | None = Path("/tmp/acc_cache"), config=None,
         left, right, labels, gt = load_scene(seed, cache)
         gts = {g["id"]: g for g in gt["larvae"]}
         n_gt_unflagged += sum(not g["flags"] for g in gt["larvae"])
+        right_inst = instances_from_labels(load_right_instances(seed, cache)) if centroid else None
         t0 = time.perf_counter()
-        det = loc.locate(left, right, instances=instances_from_labels(labels))
+        det = loc.locate(left, right, instances=instances_from_labels(labels), right_instances=right_inst)
         t_loc += time.perf_counter() - t0
         for t in det.targets:
             g = _match_gt(t, labels, gts)
@@ -245,6 +266,31 @@ def locking_sweep(seeds, *, n_steps: int = 10, step_mm: float = 0.02) -> dict:
     return {"seeds": used, "bins": bins, "raw_mean": float(raw.mean()) if raw.size else float("nan")}
 
 
+def centroid_table(seeds, cache) -> str:
+    """Centroid matching against template matching, on the same larvae (true masks in both views).
+
+    * templates: the pipeline as it is (left masks only);
+    * templates + centroid pairs: each search narrowed to the margin around its pair's centroid disparity;
+    * centroids only: every template forced too flat (``min_texture`` = 1e9), so every target takes
+      its pair's centroid disparity (the pipeline's fallback).
+    """
+    from pestloc.matching import MatchConfig
+    from pestloc.pipeline import LocatorConfig
+    runs = [("templates (ours)", dict(), False),
+            ("templates + centroid pairs", dict(), True),
+            ("centroids only", dict(match=MatchConfig(min_texture=1e9)), True)]
+    out = [f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} scenes), true masks in both views, unflagged larvae",
+           f"{'method':28s} {'located':>9s} {'|dX|':>7s} {'|dY|':>7s} {'|dZ|':>7s} {'max 3D':>7s} "
+           f"{'>1 mm':>6s} {'ms/scene':>9s}"]
+    for name, kw, centroid in runs:
+        s = summarise(evaluate(seeds, cache=cache, config=LocatorConfig(**kw), centroid=centroid))
+        out.append(f"{name:28s} {s['n']:4d}/{s['n_gt_unflagged']:<4d} " +
+                   " ".join(f"{v:7.3f}" for v in s["mean_abs"]) +
+                   f" {s['max_3d']:7.2f} {s['n_over_1mm']:6d} {s['ms_per_scene']:9.1f}")
+    out.append("(mm; ms/scene: locate() on the 1400x1000 ROI, segmentation skipped: true masks)")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--set", default="report", choices=sorted(SEED_SETS))
@@ -252,6 +298,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/acc_cache"))
     ap.add_argument("--sweep", type=int, nargs=2, metavar=("FIRST", "STOP"),
                     help="only the pixel-locking baseline sweep, on the one-larva scenes of range(FIRST, STOP)")
+    ap.add_argument("--centroid", action="store_true",
+                    help="compare centroid matching (the greenhouse robot's) with template matching")
     args = ap.parse_args(argv)
     if args.sweep:
         r = locking_sweep(range(*args.sweep))
@@ -262,6 +310,9 @@ def main(argv=None) -> int:
               f"   max |bin| {max(abs(m) for _, m in r['bins']):.3f}")
         return 0
     seeds = list(range(*args.seeds)) if args.seeds else SEED_SETS[args.set]
+    if args.centroid:
+        print(centroid_table(seeds, args.cache))
+        return 0
     ev = evaluate(seeds, cache=args.cache, progress=True)
     print(f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} scenes, default preset, n_larvae={N_LARVAE}, "
           f"ROI {ROI}, true masks)")

@@ -236,3 +236,81 @@ def test_cut_end_flags_an_oblique_cut():
     sp = strike_point(m)
     assert Locator(rig, segmenter="nir")._cut_end(m, sp)
     assert not Locator(rig, segmenter="nir", config=LocatorConfig(cut_edge_span=0))._cut_end(m, sp)
+
+
+def test_local_angle_to_the_rows_follows_a_bent_body():
+    """An L-shaped path: along the rows on one arm (cos^2 near 1), across them on the other (near 0),
+    where the end-to-end direction gives one value (about 1/2) for the whole body."""
+    rig = StereoRig.from_calibration(default_calibration(rng=0))
+    loc = Locator(rig, segmenter="nir")
+    c = np.array([1536.0, 1024.0])
+    arm = np.arange(0, 61, 1.0)
+    path = np.vstack([c + np.column_stack([arm - 60, 0 * arm]), c + np.column_stack([0 * arm[1:], arm[1:]])])
+    s_path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    c2 = loc._local_c2(path, s_path, np.array([20.0, 100.0]), 8.0)
+    assert c2[0] > 0.98 and c2[1] < 0.02
+    assert 0.3 < loc._row_alignment(path)[1] < 0.7
+
+
+def test_centroid_pairs_narrow_the_search(scenes, locator):
+    """With the right view's instances, each target is paired by centroid: its disparity lies near the
+    true one, the template search covers only the margin around it, and the located points stay put."""
+    from pestloc.roi_matching import RoiMatcher
+    s = scenes[0]
+    left_inst = instances_from_labels(s.left_instances)
+    right_inst = instances_from_labels(s.right_instances)
+    plain = locator.locate(s.left, s.right, instances=left_inst)
+    ranges = []
+    orig = RoiMatcher.match
+
+    def spy(self, *a, disparity_range_px=None, **kw):
+        ranges.append(disparity_range_px)
+        return orig(self, *a, disparity_range_px=disparity_range_px, **kw)
+    RoiMatcher.match = spy
+    try:
+        paired = locator.locate(s.left, s.right, instances=left_inst, right_instances=right_inst)
+    finally:
+        RoiMatcher.match = orig
+    gts = {g["id"]: g for g in s.gt["larvae"]}
+    n_paired = 0
+    for a, b in zip(plain.targets, paired.targets):
+        g = gts[b.instance.majority_label(s.left_instances)]
+        if g["flags"] or b.centroid_disparity_px is None:
+            continue
+        n_paired += 1
+        X = np.asarray(g["strike_point_mm"]) @ locator.rig.R1.T
+        d_true = locator.rig.f_rect * locator.rig.baseline_mm / X[2]
+        assert abs(b.centroid_disparity_px - d_true) < 4.0
+        if a.xyz_mm is not None and b.xyz_mm is not None:
+            assert np.linalg.norm(np.asarray(a.xyz_mm) - b.xyz_mm) < 0.05
+    assert n_paired >= 2
+    narrowed = [np.ptp(np.asarray(r, float)) for r in ranges if r is not None]
+    assert narrowed and max(narrowed) <= 2 * locator.config.centroid_margin_px + 1e-9
+    assert all(t.centroid_disparity_px is None for t in plain.targets)
+
+
+def test_centroid_fallback_for_a_template_too_flat(scenes):
+    """A strike point whose templates are all too flat to match: without a centroid pair it stays
+    `low_match` with no 3D point; with one it takes the pair's disparity, flagged `centroid_match`,
+    with an uncertainty that keeps `fire` off."""
+    from pestloc.matching import MatchConfig
+    s = scenes[0]
+    rig = StereoRig.from_calibration(s.calib)
+    flat = Locator(rig, segmenter="nir", config=LocatorConfig(match=MatchConfig(min_texture=1e9)))
+    left_inst = instances_from_labels(s.left_instances)
+    none = flat.locate(s.left, s.right, instances=left_inst)
+    assert none.targets and all(t.xyz_mm is None and "low_match" in t.flags for t in none.targets)
+    det = flat.locate(s.left, s.right, instances=left_inst, right_instances=instances_from_labels(s.right_instances))
+    gts = {g["id"]: g for g in s.gt["larvae"]}
+    used = [t for t in det.targets if "centroid_match" in t.flags]
+    assert used
+    for t in used:
+        g = gts[t.instance.majority_label(s.left_instances)]
+        assert t.xyz_mm is not None and not t.fire and "low_match" not in t.flags
+        if not g["flags"]:
+            assert np.linalg.norm(np.asarray(t.xyz_mm) - g["strike_point_mm"]) < 8.0
+        assert t.sigma_mm[2] > 1.0
+    off = Locator(rig, segmenter="nir", config=LocatorConfig(match=MatchConfig(min_texture=1e9),
+                                                             centroid_fallback=False))
+    det = off.locate(s.left, s.right, instances=left_inst, right_instances=instances_from_labels(s.right_instances))
+    assert all(t.xyz_mm is None for t in det.targets)

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InputError
-from .matching import MatchConfig
+from .matching import MatchConfig, match_centroids
 from .rectification import StereoRig
 from .roi_matching import RoiMatcher
 from .segmentation import Segmenter
@@ -74,6 +74,7 @@ class LocatorConfig:
     min_window_px: int = 15
     max_window_px: int = 81
     refine_3d: bool = True
+    local_blend: bool = True                # profile blend weights from each sample's local angle to the rows
     path_samples: int = 9
     path_inset_widths: float = 0.25         # path samples start this many body widths inside the tips
     profile_at_template_centre: bool = True  # a sample's disparity belongs where its template's body is
@@ -84,6 +85,11 @@ class LocatorConfig:
     profile_blend: bool = True              # blend silhouette matches into the profile by sin^2 (aperture)
     depth_correction: str = "radius"        # "radius" | "none"
     hole_check: bool = True
+    centroid_search: bool = False           # segment the right image too; search near each pair's centroid disparity
+    centroid_margin_px: float = 12.0        # half-width of that search (px of disparity)
+    centroid_row_tolerance_px: float = 3.0  # a centroid pair's rows must agree this well
+    centroid_fallback: bool = True          # a strike point too flat to match takes its pair's centroid disparity
+    centroid_sigma_px: float = 1.0          # 1-sigma of a centroid disparity (the fallback's uncertainty)
     hole_depth_mm: float = 6.0              # a candidate this far behind its leaf is a hole
     row_search_px: int = 1
     drift_threshold_px: float = 0.5
@@ -98,6 +104,8 @@ class LocatorConfig:
             x0, x1, y0, y1 = self.workspace_mm
             if not (x0 < x1 and y0 < y1):
                 raise ValueError(f"`workspace_mm` must be XMIN < XMAX, YMIN < YMAX, got {self.workspace_mm}")
+        if not (self.centroid_margin_px > 0 and self.centroid_sigma_px > 0):
+            raise ValueError("`centroid_margin_px` and `centroid_sigma_px` must be > 0")
         if self.depth_correction not in ("radius", "none"):
             raise ValueError(f"depth_correction must be one of ['none', 'radius'], got {self.depth_correction!r}")
         if self.z_tolerance_mm <= 0:
@@ -126,6 +134,7 @@ class Target:
     flags: list[str] = field(default_factory=list)
     path_xy: NDArray | None = None          # skeleton path in the original left image
     row_offset_px: float | None = None
+    centroid_disparity_px: float | None = None  # disparity of the paired right-image instance's centroid
 
 
 @dataclass
@@ -186,10 +195,16 @@ class Locator:
         return self.matcher.match(left, right, pts_rect, window_px, **kwargs)
 
     # -------------------------------------------------------------- locate
-    def locate(self, left: NDArray, right: NDArray, *, instances: list[Instance] | None = None) -> Detections:
+    def locate(self, left: NDArray, right: NDArray, *, instances: list[Instance] | None = None,
+               right_instances: list[Instance] | None = None) -> Detections:
         """Locate every larva of a stereo pair (original, distorted images).
 
-        ``instances`` skips segmentation (e.g. ground-truth masks).
+        ``instances`` skips segmentation (e.g. ground-truth masks);
+        ``right_instances`` (the right image's, segmented there when
+        ``centroid_search`` is on and none are given) pairs each target with
+        a right-image instance by centroid (`match_centroids`): its disparity
+        narrows the template search to ``centroid_margin_px`` around it and
+        is the fallback for a strike point too flat to match.
         """
         rig, cfg = self.rig, self.config
         for name, img in (("left image", left), ("right image", right)):
@@ -208,15 +223,24 @@ class Locator:
             instances = self.segmenter.segment(left)
         timings["segment"] += _ms(t)
 
+        if right_instances is None and cfg.centroid_search:
+            t = time.perf_counter()
+            right_instances = self.segmenter.segment(right)
+            timings["segment"] += _ms(t)
         H, W = grey_l.shape
+        instances = [c for c in (_clip_instance(i, H, W) for i in instances) if c is not None]
+        t = time.perf_counter()
+        d_centroid = (self._centroid_disparities(instances, [c for c in (_clip_instance(i, H, W)
+                                                                          for i in right_instances) if c is not None])
+                      if right_instances is not None else np.full(len(instances), np.nan))
+        timings["match"] += _ms(t)
         targets: list[Target] = []
         rejected: list[Instance] = []
         row_offsets = []
-        for inst in instances:
-            inst = _clip_instance(inst, H, W)
-            if inst is None:
-                continue
+        for inst, d_c in zip(instances, d_centroid):
             tgt = Target(id=len(targets) + 1, instance=inst, score=float(inst.score))
+            if np.isfinite(d_c):
+                tgt.centroid_disparity_px = float(d_c)
             t = time.perf_counter()
             x0, y0 = inst.offset_xy
             h, w = inst.mask.shape
@@ -251,6 +275,39 @@ class Locator:
         timings["total"] = total
         return Detections(rig.image_size_wh, targets, warnings, {k: round(v, 3) for k, v in timings.items()},
                           rejected)
+
+    def _centroid_disparities(self, left_inst: list[Instance], right_inst: list[Instance]) -> NDArray:
+        """Disparity of each left instance's centroid pair in the right image (NaN: unpaired).
+
+        Centroids of the mask pixels, rectified; pairs by `match_centroids`
+        under the row and disparity constraints (along y for a vertical rig).
+        """
+        out = np.full(len(left_inst), np.nan)
+        if not left_inst or not right_inst:
+            return out
+        rig = self.rig
+        a = 1 if rig.vertical else 0
+
+        def centres(insts, side):
+            c = [np.argwhere(i.mask).mean(axis=0)[::-1] + i.offset_xy for i in insts]
+            r = rig.rectify_points(np.array(c, float), side)
+            return np.column_stack([rig.baseline_sign * r[:, a], r[:, 1 - a]])
+        m = match_centroids(centres(left_inst, "left"), centres(right_inst, "right"), self.disparity_range_px,
+                            row_tolerance_px=self.config.centroid_row_tolerance_px)
+        return np.asarray(m.disparity_px, float)
+
+    def _use_centroid(self, tgt: Target, reason: str) -> bool:
+        """Whether a target whose strike point did not match (``reason``) falls back on its centroid pair."""
+        return (self.config.centroid_fallback and tgt.centroid_disparity_px is not None
+                and reason in ("low_texture", "flat_peak"))
+
+    def _search_range(self, tgt: Target):
+        """The narrowed disparity search of a target (None: the full range)."""
+        d = tgt.centroid_disparity_px
+        if d is None:
+            return None
+        m = self.config.centroid_margin_px
+        return (d - m, d + m)
 
     def _cut_end(self, mask, sp) -> bool:
         """An end of the body cut by a straight edge (a leaf edge lying over it), not rounded like a larva's.
@@ -337,7 +394,9 @@ class Locator:
                 s_all = 0.5 * (np.maximum(s_all - h, 0.0) + np.minimum(s_all + h, s_path[-1]))
             if cfg.profile_blend:
                 t_m = time.perf_counter()
-                d, whole = self._blend_silhouette(tgt, grey_l, grey_r, pts_rect, win, d, is_core, whole, roi)
+                d, whole = self._blend_silhouette(tgt, grey_l, grey_r, pts_rect, win, d, is_core, whole, roi,
+                                                  s_at=np.concatenate([[s_path[k0]], s_samp]) if cfg.local_blend
+                                                  else None, s_path=s_path)
                 dt = time.perf_counter() - t_m
                 timings["match"] += 1e3 * dt
                 t += dt
@@ -352,10 +411,18 @@ class Locator:
                 # the matches scatter far more than a smooth body allows: the profile would be an
                 # extrapolation from a piece of the body, or noise (on 911 generated larvae: 1.4 % of
                 # them, with twice the median 3D error and 3 of the 5 above 1 mm)
-                tgt.flags.append("low_match")
-                tgt.left_px = np.asarray(p2d, float)
-                timings["triangulate"] += _ms(t)
-                return
+                if not self._use_centroid(tgt, reason0):
+                    tgt.flags.append("low_match")
+                    tgt.left_px = np.asarray(p2d, float)
+                    timings["triangulate"] += _ms(t)
+                    return
+                fit = None
+        fallback = fit is None and not valid[0] and self._use_centroid(tgt, reason0)
+        if fallback:
+            # too flat to match: the greenhouse robot's estimate, the disparity of the two masks' centroids
+            # (the silhouette's, at about the centreline's depth), with its own, larger uncertainty
+            tgt.flags.append("centroid_match")
+            p_strike, d_strike, sig_d = p2d, float(tgt.centroid_disparity_px), cfg.centroid_sigma_px
         if fit is not None:
             p_strike, d_strike, sig_d, length_mm, tangent, s_mid = self._refine_3d(path, s_path, fit)
             if np.hypot(*(p_strike - p2d)) > cfg.max_refine_shift * tgt.body_width_px:
@@ -375,13 +442,13 @@ class Locator:
                 dt = time.perf_counter() - t_m
                 timings["match"] += 1e3 * dt
                 t += dt  # not counted again under "triangulate"
-        elif not valid[0]:
+        elif not valid[0] and not fallback:
             if reason0 != "outside_depth_range" or not np.isfinite(d[0]):
                 tgt.flags.append("low_match")
                 tgt.left_px = np.asarray(p2d, float)
                 timings["triangulate"] += _ms(t)
                 return
-        if fit is None and not valid[0]:
+        if fit is None and not valid[0] and not fallback:
             tgt.flags.append("outside_depth_range" if reason0 == "outside_depth_range" else "low_match")
 
         p_rect = rig.rectify_points(p_strike, "left")
@@ -431,15 +498,17 @@ class Locator:
         """
         cfg = self.config
         inst = tgt.instance if cfg.mask_template else None
+        rng = self._search_range(tgt)
         n = len(pts_rect)
         is_core = np.zeros(n, bool)
         res = res2 = None
         if cfg.core_fraction > 0 and inst is not None:
             erode = max(1, int(round(cfg.core_fraction * tgt.body_width_px / 2)))
-            res = self._match_rows(grey_l, grey_r, pts_rect, win, instance=inst, erode_px=erode, roi=roi)
+            res = self._match_rows(grey_l, grey_r, pts_rect, win, instance=inst, erode_px=erode, roi=roi,
+                                   disparity_range_px=rng)
             is_core = np.asarray(res.valid, bool).copy()
         if res is None or not is_core.all():
-            res2 = self._match_rows(grey_l, grey_r, pts_rect, win, instance=inst, roi=roi)
+            res2 = self._match_rows(grey_l, grey_r, pts_rect, win, instance=inst, roi=roi, disparity_range_px=rng)
             res = res2 if res is None else _merge(res, res2, ~is_core)
         d = np.asarray(res.disparity_px, float).copy()
         valid = np.asarray(res.valid, bool)
@@ -537,7 +606,17 @@ class Locator:
         n2 = float(t @ t)
         return t, (float(t[1 if self.rig.vertical else 0] ** 2 / n2) if n2 > 0 else 1.0)
 
-    def _blend_silhouette(self, tgt, grey_l, grey_r, pts_rect, win, d, is_core, whole, roi):
+    def _local_c2(self, path, s_path, s_at, h) -> NDArray:
+        """cos^2 of the path's local angle to the epipolar lines at arc lengths ``s_at`` (rectified)."""
+        a = np.column_stack([np.interp(s_at - h, s_path, path[:, k]) for k in range(2)])
+        b = np.column_stack([np.interp(s_at + h, s_path, path[:, k]) for k in range(2)])
+        t = self.rig.rectify_points(b, "left") - self.rig.rectify_points(a, "left")
+        n2 = np.sum(t * t, axis=1)
+        c = t[:, 1 if self.rig.vertical else 0] ** 2 / np.where(n2 > 0, n2, 1.0)
+        return np.where(n2 > 0, c, 1.0)
+
+    def _blend_silhouette(self, tgt, grey_l, grey_r, pts_rect, win, d, is_core, whole, roi, s_at=None,
+                          s_path=None):
         """Blend the whole-mask (silhouette) disparities into the core ones by sin^2 of the body's angle.
 
         The core's texture bands run across the body: on a body across the
@@ -548,15 +627,20 @@ class Locator:
         Returns the blended disparities and the whole-mask matches (reused).
         """
         _, c2 = self._row_alignment(tgt.path_xy)
-        if c2 >= 0.95 or not is_core.any():
+        if s_at is not None:
+            # a bent body runs along the rows in one part and across them in another
+            c2 = self._local_c2(tgt.path_xy, s_path, s_at, max(0.5 * win, 2.0))
+        if np.all(c2 >= 0.95) or not is_core.any():
             return d, whole
         if whole is None or len(whole.valid) != len(pts_rect):
-            whole = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, roi=roi)
+            whole = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, roi=roi,
+                                    disparity_range_px=self._search_range(tgt))
         dw = self._to_centreline(pts_rect, np.asarray(whole.disparity_px, float), tgt.body_width_px / 2.0,
                                  np.zeros(len(pts_rect), bool))
         both = is_core & np.asarray(whole.valid, bool) & np.isfinite(dw) & (np.abs(dw - d) <= 1.0)
         out = d.copy()
-        out[both] = c2 * d[both] + (1.0 - c2) * dw[both]
+        c2 = np.broadcast_to(c2, d.shape)
+        out[both] = c2[both] * d[both] + (1.0 - c2[both]) * dw[both]
         return out, whole
 
     def _plausible_length(self, length_mm, length_px, d) -> bool:
@@ -601,8 +685,9 @@ class Locator:
         if len(pts_rect) > 4:
             inner[1] = inner[-1] = False                # the end samples: their windows still reach over the caps
         est = []
+        rng = self._search_range(tgt)
         res = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, erode_px=erode,
-                              along_dir_xy=t, roi=roi, min_score=cfg.along_min_score)
+                              along_dir_xy=t, roi=roi, min_score=cfg.along_min_score, disparity_range_px=rng)
         ok = np.asarray(res.valid, bool) & inner
         if ok.sum() >= 3:
             d = self._to_centreline(pts_rect, np.asarray(res.disparity_px, float), tgt.body_width_px / 2.0, ok,
@@ -610,7 +695,8 @@ class Locator:
             est.append((c2, d, res, ok))
         if c2 < 0.95 and cfg.whole_blend:              # a weight under 0.05 is not worth a pass
             if whole is None or len(whole.valid) != len(pts_rect):
-                whole = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, roi=roi)
+                whole = self.match_rect(grey_l, grey_r, pts_rect, win, instance=tgt.instance, roi=roi,
+                                        disparity_range_px=rng)
             okw = np.asarray(whole.valid, bool) & inner
             if okw.sum() >= 3:
                 dw = self._to_centreline(pts_rect, np.asarray(whole.disparity_px, float), tgt.body_width_px / 2.0,

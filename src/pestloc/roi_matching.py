@@ -65,7 +65,7 @@ class RoiMatcher:
     def match(self, left, right, pts_rect: NDArray, window_px: int, *, instance: Instance | None = None,
               row_search_px: int = 0, erode_px: int = 0, along_dir_xy: NDArray | None = None,
               roi: "RoiWindow | None" = None, min_score: float | None = None,
-              lr_check: bool | None = None) -> MatchResult:
+              lr_check: bool | None = None, disparity_range_px=None) -> MatchResult:
         """Match rectified left points into the right image.
 
         Parameters
@@ -91,6 +91,9 @@ class RoiMatcher:
             Overrides the configuration's ``min_score`` for this call.
         lr_check : bool, optional
             Overrides the configuration's ``lr_check`` for this call.
+        disparity_range_px : (2,) or (N, 2) array_like, optional
+            A narrower search than the matcher's range (e.g. around a coarse
+            estimate), clipped to it; the crops stay those of the full range.
 
         Returns
         -------
@@ -98,6 +101,10 @@ class RoiMatcher:
             Disparities along the baseline, > 0 in front of the rig.
         """
         dmin, dmax = self.disparity_range_px
+        rng = (dmin, dmax)
+        if disparity_range_px is not None:
+            r = np.asarray(disparity_range_px, float)
+            rng = np.clip(r, dmin, dmax) if r.size != 2 or r.ndim == 2 else tuple(np.clip(r, dmin, dmax))
         if roi is None or not roi.contains(self._bounds(pts_rect, window_px, row_search_px)):
             roi = self.roi(left, right, pts_rect, window_px, row_search_px=row_search_px)
         L, R = roi.images(along_dir_xy)
@@ -110,7 +117,7 @@ class RoiMatcher:
             cfg = replace(cfg, min_score=min_score)
         if lr_check is not None:
             cfg = replace(cfg, lr_check=lr_check)
-        return match_points(L, R, pts, disparity_range_px=(dmin, dmax), window_px=window_px,
+        return match_points(L, R, pts, disparity_range_px=rng, window_px=window_px,
                             template_masks=masks, config=cfg)
 
     def _bounds(self, pts_rect, window_px, row_search_px, extra_px=0.0):
