@@ -20,7 +20,8 @@ def register(app: typer.Typer) -> None:
     app.command("locate")(locate)
 
 
-def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics):
+def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
+                  centroid_search: bool = False):
     from ..pipeline import Locator, LocatorConfig
     from ..rectification import StereoRig
     from ..segmentation import available
@@ -30,7 +31,7 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
     try:
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
                             workspace_mm=tuple(workspace_mm) if workspace_mm else None,
-                            z_tolerance_mm=z_tolerance_mm)
+                            z_tolerance_mm=z_tolerance_mm, centroid_search=centroid_search)
     except ValueError as e:
         raise InputError(str(e)) from None
     robot = io.read_extrinsics(extrinsics) if extrinsics else None
@@ -42,7 +43,7 @@ def locate_pair(locator, left: Path, right: Path, *, truth: bool = False) -> tup
     t0 = time.perf_counter()
     L, R = io.read_image(left), io.read_image(right)
     decode_ms = 1e3 * (time.perf_counter() - t0)
-    instances = None
+    instances = right_instances = None
     if truth:
         from ..segmentation.truth import TruthSegmenter
         inst_path = left.with_name(left.stem.replace("left", "left_instances") + ".png") \
@@ -50,8 +51,13 @@ def locate_pair(locator, left: Path, right: Path, *, truth: bool = False) -> tup
         if not inst_path.is_file():
             raise InputError(f"--segmenter truth needs {inst_path}")
         instances = TruthSegmenter(io.read_image(inst_path)).segment(L)
+        if locator.config.centroid_search:
+            r_path = inst_path.with_name(inst_path.name.replace("left", "right"))
+            if not r_path.is_file():
+                raise InputError(f"--segmenter truth with --centroid-search needs {r_path}")
+            right_instances = TruthSegmenter(io.read_image(r_path)).segment(R)
     from ..results import to_result_dict
-    det = locator.locate(L, R, instances=instances)
+    det = locator.locate(L, R, instances=instances, right_instances=right_instances)
     return to_result_dict(det, left_image=str(left), right_image=str(right), decode_ms=decode_ms), det, (L, R)
 
 
@@ -68,9 +74,14 @@ def locate(
     extrinsics: Path = typer.Option(None, "--extrinsics", help="ROBOT_FROM_CAMERA.json (4x4, mm)."),
     csv_out: Path = typer.Option(None, "--csv", help="Also write the targets as CSV."),
     annotate: Path = typer.Option(None, "--annotate", help="Write annotated images into this folder."),
+    centroid_search: bool = typer.Option(
+        False, "--centroid-search",
+        help="Segment the right image too: pair the instances by centroid, search near each pair's "
+             "disparity, and fall back on it where a template is too flat (flag centroid_match)."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
-    locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics)
+    locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
+                                   centroid_search)
     lp, rp = Path(left), Path(right)
     many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
     if not many:
