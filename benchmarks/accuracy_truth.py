@@ -7,7 +7,8 @@ whose 3D error exceeds 1 mm (with their ground-truth flags, radius, depth
 and leaf slope), the actual error spread over the predicted ``sigma_mm``
 per axis, the signed Z error by body-radius band, the pixel-locking bins
 (disparity error binned by the true disparity's fractional part) and the
-strike point's image error over the true body width.
+strike point's image error over the true body width (also with the 2D
+arc-length midpoint, ``arc_length_3d=False``).
 
 Seed sets (scenes: ``PRESETS["default"]``, ``default_calibration(rng=0)``,
 ROI 1400x1000 at (800, 500), n_larvae=3):
@@ -317,6 +318,11 @@ def main(argv=None) -> int:
     print(f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} scenes, default preset, n_larvae={N_LARVAE}, "
           f"ROI {ROI}, true masks)")
     print(report(summarise(ev)))
+    from pestloc.pipeline import LocatorConfig
+    s2 = summarise(evaluate(seeds, cache=args.cache, config=LocatorConfig(arc_length_3d=False)))
+    print(f"strike point / body width with the 2D arc-length midpoint (arc_length_3d=False; issue #4), x / y: "
+          f"mean {s2['img_mean'][0]:.3f} / {s2['img_mean'][1]:.3f}, max {s2['img_max'][0]:.3f} / "
+          f"{s2['img_max'][1]:.3f} ({s2['n']} located)")
     return 0
 
 

@@ -8,7 +8,7 @@ with the same scene settings, and a pixel-locking check on a baseline sweep.
 import numpy as np
 import pytest
 
-from pestloc.pipeline import Locator
+from pestloc.pipeline import Locator, LocatorConfig
 from pestloc.rectification import StereoRig
 from pestloc.segmentation.base import instances_from_labels
 from pestloc.synthetic import PRESETS, default_calibration, make_scene
@@ -23,14 +23,15 @@ def _gt_of(t, labels, gts):
 
 
 @pytest.fixture(scope="module")
-def records():
+def ci_scenes():
     calib = default_calibration(rng=0)
-    loc = None
+    return [make_scene(PRESETS["default"], calib=calib, roi=ROI, rng=seed, n_larvae=3) for seed in CI_SEEDS]
+
+
+def _records(scenes, config=None):
+    loc = Locator(StereoRig.from_calibration(scenes[0].calib), segmenter="nir", config=config or LocatorConfig())
     rows = []
-    for seed in CI_SEEDS:
-        s = make_scene(PRESETS["default"], calib=calib, roi=ROI, rng=seed, n_larvae=3)
-        if loc is None:
-            loc = Locator(StereoRig.from_calibration(s.calib), segmenter="nir")
+    for s in scenes:
         det = loc.locate(s.left, s.right, instances=instances_from_labels(s.left_instances))
         gts = {g["id"]: g for g in s.gt["larvae"]}
         for t in det.targets:
@@ -46,6 +47,11 @@ def records():
     missed = [r for r in rows if r["err"] is None]
     assert len(missed) <= 1, missed
     return [r for r in rows if r["err"] is not None]
+
+
+@pytest.fixture(scope="module")
+def records(ci_scenes):
+    return _records(ci_scenes)
 
 
 def test_3d_error_with_true_masks(records):
@@ -78,9 +84,20 @@ def test_z_bias_flat_across_radius(records):
 
 def test_refined_strike_point_over_body_width(records):
     img = np.abs(np.array([r["img"] for r in records]))
-    # measured: mean 0.015 / 0.018, max 0.066 / 0.054 (x / y)
+    # measured: mean 0.014 / 0.018, max 0.068 / 0.055 (x / y)
     assert img.mean(axis=0).max() <= 0.05
     assert img.max() <= 0.15
+
+
+def test_2d_midpoint_strike_point_over_body_width(ci_scenes):
+    """Issue #4's goal for the 2D method: the image arc-length midpoint (the lifted path only gives its
+    depth and the body's slope there, which moves the surface point facing the camera along the body)."""
+    img = np.abs(np.array([r["img"] for r in _records(ci_scenes, LocatorConfig(arc_length_3d=False))]))
+    assert len(img) >= 18
+    # measured (19 larvae): mean 0.017 / 0.020, max 0.064 / 0.065 (x / y); report seeds (309): 0.022 / 0.021,
+    # max 0.131 / 0.139
+    assert img.mean(axis=0)[0] <= 0.09 and img.mean(axis=0)[1] <= 0.07
+    assert img.max(axis=0)[0] <= 0.23 and img.max(axis=0)[1] <= 0.16
 
 
 def _sweep(seed, n_steps=10, step_mm=0.02):

@@ -74,6 +74,7 @@ class LocatorConfig:
     min_window_px: int = 15
     max_window_px: int = 81
     refine_3d: bool = True
+    arc_length_3d: bool = True              # False: the 2D arc-length midpoint, the profile only for depth and slope
     local_blend: bool = True                # profile blend weights from each sample's local angle to the rows
     path_samples: int = 9
     path_inset_widths: float = 0.25         # path samples start this many body widths inside the tips
@@ -575,7 +576,10 @@ class Locator:
         The path is lifted to 3D with the disparity profile fitted along its
         2D arc length; the strike point is taken at half the 3D length, and
         its disparity from the same profile (which averages the noise of all
-        the matched samples).
+        the matched samples). With ``arc_length_3d`` off the midpoint is the
+        2D one (half the image arc length), and the lifted path still gives
+        its depth, the body's 3D tangent there (the slope that moves the
+        surface point facing the camera along the body) and the length.
         """
         rig = self.rig
         d_path = fit(s_path)[0]
@@ -587,9 +591,10 @@ class Locator:
             p_mid = midpoint_along(path, np.diff(s_path))
             length = None
         else:
-            p_mid = midpoint_along(path, seg3)
-            cum3 = np.concatenate([[0.0], np.cumsum(seg3)])
-            s_mid = float(np.interp(cum3[-1] / 2, cum3, s_path))
+            w = seg3 if self.config.arc_length_3d else np.diff(s_path)
+            p_mid = midpoint_along(path, w)
+            cum = np.concatenate([[0.0], np.cumsum(w)])
+            s_mid = float(np.interp(cum[-1] / 2, cum, s_path))
             length = float(seg3.sum())
             h = max(3.0, 0.1 * s_path[-1])
             a = np.array([np.interp(s_mid - h, s_path, P3[:, k]) for k in range(3)])
