@@ -117,7 +117,8 @@ def evaluate(seeds, *, cache: Path | None = Path("/tmp/acc_cache"), config=None,
              centroid: bool = False) -> dict:
     """Locate every larva of the scenes with its true mask; per-larva records of the unflagged ones.
 
-    ``centroid``: also pass the right view's true instances (centroid pairs).
+    ``centroid``: also pass the right view's true instances (centroid pairs), and count a target
+    located by the centroid fallback (``low_match`` + ``centroid_match``) as located.
     """
     from pestloc.pipeline import BLOCKING_FLAGS, Locator, LocatorConfig
     from pestloc.rectification import StereoRig
@@ -139,7 +140,10 @@ def evaluate(seeds, *, cache: Path | None = Path("/tmp/acc_cache"), config=None,
             g = _match_gt(t, labels, gts)
             if g is None or g["flags"]:
                 continue
-            if t.xyz_mm is None or BLOCKING_FLAGS & set(t.flags):
+            blocking = BLOCKING_FLAGS & set(t.flags)
+            if centroid and "centroid_match" in t.flags:
+                blocking = blocking - {"low_match"}
+            if t.xyz_mm is None or blocking:
                 # not located, or located with a flag that says not to trust it (fire is off)
                 pipeline_flagged.append({"seed": seed, "id": g["id"], "flags": list(t.flags)})
                 continue

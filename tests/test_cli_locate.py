@@ -141,17 +141,29 @@ def test_demo_runs(tmp_path, capsys):
     assert any((tmp_path / "demo" / "annotated").glob("*_left_annotated.png"))
 
 
-def test_locate_with_centroid_search(tmp_path, data):
+def test_locate_with_centroid_search(tmp_path, data, monkeypatch):
     """--centroid-search pairs each target with the right view's instance: same points as without it."""
+    from pestloc.pipeline import Locator
     _, dirs = data
     d = next(d for d in dirs if any(g["visible_px"] > 500 for g in json.loads((d / "gt.json").read_text())["larvae"]))
     base = ["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(d / "calib.json"),
             "--segmenter", "truth"]
+    paired = []
+    orig = Locator._centroid_disparities
+
+    def spy(self, left_inst, right_inst):
+        out = orig(self, left_inst, right_inst)
+        paired.append(int(np.isfinite(out).sum()))
+        return out
+    monkeypatch.setattr(Locator, "_centroid_disparities", spy)
     assert main(base + ["--out", str(tmp_path / "a.json")]) == 0
+    assert not paired
     assert main(base + ["--centroid-search", "--out", str(tmp_path / "b.json")]) == 0
+    assert paired and paired[0] >= 1
     a = json.loads((tmp_path / "a.json").read_text())["targets"]
     b = json.loads((tmp_path / "b.json").read_text())["targets"]
     assert len(a) == len(b) and any(t["xyz_mm"] for t in b)
+    assert sum(bool(t["xyz_mm"]) for t in a) == sum(bool(t["xyz_mm"]) for t in b)
     for ta, tb in zip(a, b):
         if ta["xyz_mm"] and tb["xyz_mm"]:
             np.testing.assert_allclose(ta["xyz_mm"], tb["xyz_mm"], atol=0.05)

@@ -284,9 +284,30 @@ def test_centroid_pairs_narrow_the_search(scenes, locator):
         if a.xyz_mm is not None and b.xyz_mm is not None:
             assert np.linalg.norm(np.asarray(a.xyz_mm) - b.xyz_mm) < 0.05
     assert n_paired >= 2
-    narrowed = [np.ptp(np.asarray(r, float)) for r in ranges if r is not None]
-    assert narrowed and max(narrowed) <= 2 * locator.config.centroid_margin_px + 1e-9
+    narrowed = [np.asarray(r, float) for r in ranges if r is not None]
+    assert narrowed and max(np.ptp(r) for r in narrowed) <= 2 * locator.config.centroid_margin_px + 1e-9
+    centres = [b.centroid_disparity_px for b in paired.targets if b.centroid_disparity_px is not None]
+    assert all(min(abs(r.mean() - c) for c in centres) < 1e-9 for r in narrowed)   # centred on a pair's
     assert all(t.centroid_disparity_px is None for t in plain.targets)
+
+
+def test_a_misleading_centroid_pair_falls_back_to_the_full_search(scenes, locator):
+    """Right masks shifted by 14 px (a segmentation that differs between the views): the peak leaves the
+    narrowed window; the target is matched again over the full range and located as without pairs."""
+    s = scenes[0]
+    left_inst = instances_from_labels(s.left_instances)
+    plain = locator.locate(s.left, s.right, instances=left_inst)
+    shifted = instances_from_labels(np.roll(s.right_instances, 14, axis=1))
+    det = locator.locate(s.left, s.right, instances=left_inst, right_instances=shifted)
+    n = 0
+    for a, b in zip(plain.targets, det.targets):
+        assert a.flags == b.flags
+        if a.xyz_mm is not None:
+            np.testing.assert_allclose(b.xyz_mm, a.xyz_mm, atol=0.05)
+            if b.centroid_disparity_px is not None:
+                n += 1
+                assert b.wide_search
+    assert n >= 2
 
 
 def test_centroid_fallback_for_a_template_too_flat(scenes):
@@ -306,11 +327,31 @@ def test_centroid_fallback_for_a_template_too_flat(scenes):
     assert used
     for t in used:
         g = gts[t.instance.majority_label(s.left_instances)]
-        assert t.xyz_mm is not None and not t.fire and "low_match" not in t.flags
+        assert t.xyz_mm is not None and not t.fire and "low_match" in t.flags   # the template did fail
         if not g["flags"]:
             assert np.linalg.norm(np.asarray(t.xyz_mm) - g["strike_point_mm"]) < 8.0
         assert t.sigma_mm[2] > 1.0
+    # a long baseline makes 1 px of disparity worth less depth: the sigma would let it fire, low_match does not
+    c = default_calibration(rng=0, baseline_mm=100.0)
+    s2 = make_scene(PRESETS["default"], calib=c, roi=ROI, rng=102, n_larvae=3)
+    flat2 = Locator(StereoRig.from_calibration(s2.calib), segmenter="nir",
+                    config=LocatorConfig(match=MatchConfig(min_texture=1e9)))
+    det2 = flat2.locate(s2.left, s2.right, instances=instances_from_labels(s2.left_instances),
+                        right_instances=instances_from_labels(s2.right_instances))
+    used2 = [t for t in det2.targets if "centroid_match" in t.flags]
+    assert used2 and not any(t.fire for t in used2)
     off = Locator(rig, segmenter="nir", config=LocatorConfig(match=MatchConfig(min_texture=1e9),
                                                              centroid_fallback=False))
     det = off.locate(s.left, s.right, instances=left_inst, right_instances=instances_from_labels(s.right_instances))
     assert all(t.xyz_mm is None for t in det.targets)
+
+
+def test_a_narrowed_search_outside_the_range_is_an_error(scenes, locator):
+    """RoiMatcher.match clips a narrowed search to its range; one wholly outside it says so."""
+    s = scenes[0]
+    pts = locator.rig.rectify_points(np.array([[700.0, 500.0]]), "left")
+    dmin, dmax = locator.matcher.disparity_range_px
+    ok = locator.matcher.match(s.left, s.right, pts, 21, disparity_range_px=(dmin - 50, dmin + 10))
+    assert len(ok.disparity_px) == 1
+    with pytest.raises(ValueError, match="overlap"):
+        locator.matcher.match(s.left, s.right, pts, 21, disparity_range_px=(dmax + 5, dmax + 20))

@@ -136,6 +136,7 @@ class Target:
     path_xy: NDArray | None = None          # skeleton path in the original left image
     row_offset_px: float | None = None
     centroid_disparity_px: float | None = None  # disparity of the paired right-image instance's centroid
+    wide_search: bool = False               # the search narrowed around it failed: matched over the full range
 
 
 @dataclass
@@ -305,7 +306,7 @@ class Locator:
     def _search_range(self, tgt: Target):
         """The narrowed disparity search of a target (None: the full range)."""
         d = tgt.centroid_disparity_px
-        if d is None:
+        if d is None or tgt.wide_search:
             return None
         m = self.config.centroid_margin_px
         return (d - m, d + m)
@@ -371,6 +372,12 @@ class Locator:
 
         t = time.perf_counter()
         res, d, valid, sig, is_core, whole = self._match_samples(tgt, grey_l, grey_r, pts_rect, win, roi)
+        if self._search_range(tgt) is not None and (
+                valid.mean() < cfg.min_matched_fraction or str(res.reason[0]) == "outside_depth_range"):
+            # the best match at the edge of the narrowed search, or most of the body unmatched there:
+            # the centroid pair misled (masks that differ between the views); search the whole range
+            tgt.wide_search = True
+            res, d, valid, sig, is_core, whole = self._match_samples(tgt, grey_l, grey_r, pts_rect, win, roi)
         timings["match"] += _ms(t)
 
         t = time.perf_counter()
@@ -418,12 +425,6 @@ class Locator:
                     timings["triangulate"] += _ms(t)
                     return
                 fit = None
-        fallback = fit is None and not valid[0] and self._use_centroid(tgt, reason0)
-        if fallback:
-            # too flat to match: the greenhouse robot's estimate, the disparity of the two masks' centroids
-            # (the silhouette's, at about the centreline's depth), with its own, larger uncertainty
-            tgt.flags.append("centroid_match")
-            p_strike, d_strike, sig_d = p2d, float(tgt.centroid_disparity_px), cfg.centroid_sigma_px
         if fit is not None:
             p_strike, d_strike, sig_d, length_mm, tangent, s_mid = self._refine_3d(path, s_path, fit)
             if np.hypot(*(p_strike - p2d)) > cfg.max_refine_shift * tgt.body_width_px:
@@ -435,6 +436,14 @@ class Locator:
             if not self._plausible_length(length_mm, s_path[-1], d_strike):
                 fit = None  # the disparity profile is broken: keep the strike point's own match
                 p_strike, d_strike, sig_d, length_mm, tangent = p2d, float(d[0]), float(sig[0]), None, None
+        fallback = fit is None and not valid[0] and self._use_centroid(tgt, reason0)
+        if fallback:
+            # too flat to match: the greenhouse robot's estimate, the disparity of the two masks' centroids
+            # (the silhouette's, at about the centreline's depth), with its own, larger uncertainty; the
+            # template match did fail, so the target keeps `low_match` (fire off: a centroid pair can be
+            # millimetres off where one view hides more of the body than the other)
+            tgt.flags.extend(["low_match", "centroid_match"])
+            p_strike, d_strike, sig_d = p2d, float(tgt.centroid_disparity_px), cfg.centroid_sigma_px
         if fit is not None:
             if cfg.core_along_body:
                 t_m = time.perf_counter()

@@ -93,7 +93,8 @@ class RoiMatcher:
             Overrides the configuration's ``lr_check`` for this call.
         disparity_range_px : (2,) or (N, 2) array_like, optional
             A narrower search than the matcher's range (e.g. around a coarse
-            estimate), clipped to it; the crops stay those of the full range.
+            estimate), clipped to it (each range must overlap it: ValueError
+            otherwise); the crops stay those of the full range.
 
         Returns
         -------
@@ -103,8 +104,11 @@ class RoiMatcher:
         dmin, dmax = self.disparity_range_px
         rng = (dmin, dmax)
         if disparity_range_px is not None:
-            r = np.asarray(disparity_range_px, float)
-            rng = np.clip(r, dmin, dmax) if r.size != 2 or r.ndim == 2 else tuple(np.clip(r, dmin, dmax))
+            r = np.clip(np.asarray(disparity_range_px, float), dmin, dmax)
+            lo_hi = r.reshape(-1, 2)
+            if not np.all(lo_hi[:, 0] < lo_hi[:, 1]):
+                raise ValueError(f"`disparity_range_px` must overlap the matcher's range ({dmin:.1f}, {dmax:.1f})")
+            rng = r if r.ndim == 2 else (float(r[0]), float(r[1]))
         if roi is None or not roi.contains(self._bounds(pts_rect, window_px, row_search_px)):
             roi = self.roi(left, right, pts_rect, window_px, row_search_px=row_search_px)
         L, R = roi.images(along_dir_xy)
