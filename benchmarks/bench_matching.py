@@ -9,7 +9,8 @@ On the same rectified 3072x2048 pair, for the same target points:
   (c)    cv2.matchTemplate(TM_CCOEFF_NORMED), same window, whole row, no constraint:
          c-int = integer argmax, c-par = plus a 3-point parabola
 
-Prints time per target, ratio against ours and the disparity error.
+Prints time per target, ratio against ours, the disparity error and the depth error it
+makes (Z = f_rect B / d) at the true points.
 
 Without arguments it builds its own exactly warped synthetic pair (textured
 background plane plus larva-like elliptical patches, each at its own known
@@ -142,7 +143,7 @@ def scene_pairs(folder: Path):
         yield dict(name=f"{sd.name} ({n_clean} unflagged): ", left=lr, right=rr, pts=pl,
                    flags=[",".join(g.get("flags", [])) for g in larvae], d_axis=d_axis,
                    masks=masks, masks_full=masks_full, windows=windows,
-                   d_true=pl[:, 0] - pr[:, 0],
+                   d_true=pl[:, 0] - pr[:, 0], fb=rig.f_rect * rig.baseline_mm,
                    drange=rig.disparity_range_px((400.0, 600.0)))
 
 
@@ -232,12 +233,15 @@ def run_template_whole_row(case):
     return time.perf_counter() - t0, np.array(d_int, float), np.array(d_par)
 
 
-def _err_stats(d, d_true):
+def _err_stats(d, d_true, fb):
+    """Median and RMS |disparity error| (px) and median |Z error| (mm, Z = fb / d) of the points
+    within 3 px; the count of the others (or NaN)."""
     e = d - d_true
     good = np.isfinite(e) & (np.abs(e) < 3)
     med = np.median(np.abs(e[good])) if good.any() else np.nan
     rms = np.sqrt(np.mean(e[good] ** 2)) if good.any() else np.nan
-    return med, rms, int(np.sum(~good))
+    dz = np.median(np.abs(fb / d[good] - fb / d_true[good])) if good.any() else np.nan
+    return med, rms, dz, int(np.sum(~good))
 
 
 def _best_of(repeats, fn, *args, **kw):
@@ -279,11 +283,11 @@ def benchmark(case, repeats=3):
           f"window(s) {wins if len(wins) < 4 else f'{len(wins)} sizes'}, "
           f"disparity {lo:.1f}..{hi:.1f} px")
     print(f"{'method':30s} {'ms/target':>10s} {'cpu ms':>8s} {'x ours':>8s} {'median|e|':>10s} "
-          f"{'rms|e|':>8s} {'>=3px/nan':>9s}")
+          f"{'rms|e|':>8s} {'med|dZ|mm':>10s} {'>=3px/nan':>9s}")
     for name, t, cpu, d in rows:
-        med, rms, bad = _err_stats(d, case["d_true"])
+        med, rms, dz, bad = _err_stats(d, case["d_true"], case["fb"])
         print(f"{name:30s} {t / n * 1e3:10.3f} {cpu / n * 1e3:8.3f} {t / t_ours:8.1f} {med:10.3f} "
-              f"{rms:8.3f} {bad:9d}")
+              f"{rms:8.3f} {dz:10.3f} {bad:9d}")
     e_valid = np.abs(rows[0][3] - case["d_true"])[valid]
     if "flags" in case:
         for i, f in enumerate(case["flags"]):
@@ -307,7 +311,7 @@ def main(argv=None):
     print(f"OpenCV {cv2.__version__}, {cv2.getNumThreads()} threads")
     if args.scenes is None:
         left, right, pts, masks, d_true = synthetic_pair(args.targets, args.seed)
-        cases = [dict(name="synthetic pair: ", left=left, right=right, pts=pts, masks=masks,
+        cases = [dict(name="synthetic pair: ", left=left, right=right, pts=pts, masks=masks, fb=FX_RECT * BASELINE_MM,
                       windows=[WINDOW] * len(pts), d_true=d_true, drange=DRANGE)]
     else:
         cases = scene_pairs(args.scenes)
