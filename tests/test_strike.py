@@ -626,6 +626,14 @@ def test_accuracy_projected_tubes_300():
     _check_accuracy(err)
 
 
+def _horizontal_body(shape_hw, x0, x1, thickness):
+    """A capsule mask along the middle row from column x0 to x1 (rounded ends, as cv2.line draws)."""
+    import cv2
+    m = np.zeros(shape_hw, np.uint8)
+    cv2.line(m, (x0, shape_hw[0] // 2), (x1, shape_hw[0] // 2), 1, thickness)
+    return m.astype(bool)
+
+
 def _right_left(values, path_xy):
     """Per-end values of a horizontal body, as (right end, left end) whichever end its path starts at."""
     return (values[0], values[1]) if path_xy[0, 0] > path_xy[-1, 0] else (values[1], values[0])
@@ -634,11 +642,8 @@ def _right_left(values, path_xy):
 @pytest.mark.parametrize("thickness", [8, 14, 24])
 def test_end_width_ratios_tell_a_cut_end_from_a_rounded_one(thickness):
     """A capsule's rounded ends are narrow 0.15 widths in; an end cut straight (a leaf edge over it) is not."""
-    import cv2
     from pestloc.strike import end_width_ratios
-    m = np.zeros((60, 200), np.uint8)
-    cv2.line(m, (30, 30), (170, 30), 1, thickness)
-    m = m.astype(bool)
+    m = _horizontal_body((60, 200), 30, 170, thickness)
     sp = strike_point(m)
     r = end_width_ratios(m, sp.path_xy, sp.body_width_px)
     assert max(r) < 0.8, r
@@ -654,11 +659,8 @@ def test_end_width_ratios_tell_a_cut_end_from_a_rounded_one(thickness):
 def test_end_cut_spans_see_an_oblique_cut(thickness, angle_deg):
     """A straight edge closing an end across the body (a leaf edge at any angle) spans about one width;
     a rounded cap's straightest piece spans well under it. Oblique cuts escape the width test."""
-    import cv2
     from pestloc.strike import end_cut_spans
-    m = np.zeros((80, 240), np.uint8)
-    cv2.line(m, (30, 40), (200, 40), 1, thickness)
-    m = m.astype(bool)
+    m = _horizontal_body((80, 240), 30, 200, thickness)
     sp = strike_point(m)
     spans = end_cut_spans(m, sp.path_xy, sp.body_width_px)
     assert max(spans) < 0.6, spans
