@@ -140,3 +140,50 @@ def test_no_pixel_locking_on_generated_scenes():
     assert len(bins) >= 9
     # measured: |bin| <= 0.011 px (seeds 2-8 of the same sweep)
     assert np.abs(bins).max() <= 0.05, np.round(bins, 3)
+
+
+def _nir_records(scenes, nir_config):
+    """3D errors of the located, unblocked, unflagged larvae that `nir` detects (mask IoU >= 0.5), and
+    the detected masks' IoU."""
+    from pestloc.pipeline import BLOCKING_FLAGS
+    from pestloc.segmentation.base import ScaleHint
+    from pestloc.segmentation.nir import NirSegmenter
+    calib = scenes[0].calib
+    seg = NirSegmenter(nir_config, scale=ScaleHint(calib.left.fx, (400.0, 600.0)))
+    loc = Locator(StereoRig.from_calibration(calib), segmenter=seg)
+    errs, ious = [], []
+    for s in scenes:
+        gts = {g["id"]: g for g in s.gt["larvae"]}
+        for t in loc.locate(s.left, s.right).targets:
+            gid = t.instance.majority_label(s.left_instances)
+            g = gts.get(gid)
+            if g is None or g["flags"]:
+                continue
+            m = np.zeros(s.left_instances.shape, bool)
+            (x0, y0), (h, w) = t.instance.offset_xy, t.instance.mask.shape
+            m[y0:y0 + h, x0:x0 + w] = t.instance.mask
+            truth = s.left_instances == gid
+            iou = (m & truth).sum() / (m | truth).sum()
+            if iou < 0.5:
+                continue
+            ious.append(iou)
+            if t.xyz_mm is not None and not BLOCKING_FLAGS & set(t.flags):
+                errs.append(np.asarray(t.xyz_mm) - g["strike_point_mm"])
+    return np.array(errs), np.array(ious)
+
+
+def test_3d_error_with_nir_masks_and_the_shadow_trim(ci_scenes):
+    """Issue #6: #5's 3D goals on the larvae `nir` detects. Its masks take in the larva's cast shadow;
+    the shadow trim (segmentation/shadow.py) cuts it off, which is what brings X and Y near the goals."""
+    from pestloc.segmentation.nir import NirConfig
+    E, iou = _nir_records(ci_scenes, NirConfig())
+    E0, iou0 = _nir_records(ci_scenes, NirConfig(shadow_trim=None))
+    assert len(E) >= 14 and len(E0) >= 14
+    mean, mean0 = np.abs(E).mean(axis=0), np.abs(E0).mean(axis=0)
+    # measured (17 larvae): trimmed 0.072 / 0.120 / 0.204 mm, max 3D 0.65 mm, mask IoU 0.914;
+    # untrimmed 0.269 / 0.365 / 0.220 mm, max 1.88 mm, IoU 0.835. Held-out seeds 1000-1059 (78 larvae):
+    # 0.149 / 0.148 / 0.204 mm (docs/segmentation.md)
+    assert mean[0] <= 0.15 and mean[1] <= 0.2 and mean[2] <= 0.3, mean
+    assert np.linalg.norm(E, axis=1).max() <= 1.2
+    assert mean[:2].sum() <= 0.5 * mean0[:2].sum(), (mean, mean0)
+    assert iou.mean() >= 0.88 and iou.mean() >= iou0.mean() + 0.05, (iou.mean(), iou0.mean())

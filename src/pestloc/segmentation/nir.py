@@ -62,6 +62,7 @@ from numpy.typing import NDArray
 
 from ..types import Instance
 from .base import ScaleHint, instances_from_labels, to_grey
+from .shadow import ShadowTrimConfig, trim_cast_shadow
 
 
 def check_image(image, name: str = "image") -> NDArray[np.uint8]:
@@ -117,6 +118,8 @@ class NirConfig:
     split_refine_ratio: float = 1.0       # a split seed is refined with at least this share of its threshold
     max_width_cv: float = 0.2             # width variation along the ridge of the mask (larvae <= 0.16 on the tuning seeds)
     min_edge_sharpness: float = 0.19      # boundary gradient / contrast (shadows are soft)
+    shadow_trim: ShadowTrimConfig | None = field(default_factory=ShadowTrimConfig)  # accepted masks lose
+                                          # the larva's cast shadow (segmentation/shadow.py); None: off
     scale: ScaleHint = field(default_factory=ScaleHint)
 
     def __post_init__(self) -> None:
@@ -137,6 +140,8 @@ class NirConfig:
                     raise ValueError(f"`refine_fractions` must be increasing values in (0, 1), got {v}")
             elif isinstance(v, tuple) and not (0 < v[0] < v[1]):
                 raise ValueError(f"`{f.name}` must be (low, high) with 0 < low < high, got {v}")
+        if self.shadow_trim is not None and not isinstance(self.shadow_trim, ShadowTrimConfig):
+            raise TypeError(f"`shadow_trim` must be a ShadowTrimConfig or None, got {type(self.shadow_trim).__name__}")
         if not (self.split_step > 1 and self.split_steps >= 0 and 0 < self.touch_width_ratio <= 1):
             raise ValueError("need `split_step` > 1, `split_steps` >= 0, 0 < `touch_width_ratio` <= 1")
         if not 0 < self.min_darkness < self.max_darkness <= 1:
@@ -398,6 +403,9 @@ class NirSegmenter:
             feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok,
                              pre if part is mask else None)     # the unsplit mask: reuse its distances
             feat["ok"] = self._accept(feat)
+            if feat["ok"] and cfg.shadow_trim is not None:
+                part, trim = trim_cast_shadow(part, d, cfg.shadow_trim)
+                feat["shadow_trim"] = trim
             xx0, yy0, ww, hh = cv2.boundingRect(part.view(np.uint8))
             score = float(np.clip((feat["level"] - 0.3) / 0.4, 0.0, 1.0))
             out.append((Instance(part[yy0:yy0 + hh, xx0:xx0 + ww].copy(), (xy[0] + xx0, xy[1] + yy0), score),
