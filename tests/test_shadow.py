@@ -51,6 +51,7 @@ def test_end_shadow_is_cut_back_with_a_round_cap():
     out, info = trim_cast_shadow(mask, d)
     assert info.side == 0 and info.end is not None
     assert abs(info.end_cut_px - 9.0) <= 2.0, info
+    assert max(info.overhang_px) == pytest.approx(info.end_cut_px, abs=0.01) and min(info.overhang_px) < 1.6
     assert np.nonzero(mask & ~out)[1].min() > 125               # only past the second end
     assert _iou(mask, body) < 0.92 < _iou(out, body)
     # the cut end stays round: the last columns of the body taper

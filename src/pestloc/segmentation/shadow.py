@@ -70,12 +70,14 @@ class ShadowTrimConfig:
 @dataclass(frozen=True)
 class ShadowTrim:
     """What `trim_cast_shadow` did: the side (+1 / -1 along the path's left normal, 0 none),
-    the pixels it dropped there, the end it cut (0 first, 1 last, None) and by how much."""
+    the pixels it dropped there, the end it cut (0 first, 1 last, None) and by how much, and the
+    overhang it measured at each end (px, 0 where no rim was found)."""
 
     side: int = 0
     side_px: int = 0
     end: int | None = None
     end_cut_px: float = 0.0
+    overhang_px: tuple[float, float] = (0.0, 0.0)
 
 
 _LAT_STEP = 0.5                        # px between samples across the body
@@ -139,8 +141,8 @@ def trim_cast_shadow(mask: NDArray[np.bool_], darkness: NDArray,
             return mask, ShadowTrim()
         if sp.flags or sp.body_length_px < 2 * sp.body_width_px:
             return out, ShadowTrim(side, side_px)
-    out, end, cut = _trim_end(out, d, sp, config)
-    return out, ShadowTrim(side, side_px, end, cut)
+    out, end, cut, overhang = _trim_end(out, d, sp, config)
+    return out, ShadowTrim(side, side_px, end, cut, overhang)
 
 
 def _largest(m: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -337,11 +339,11 @@ def _trim_end(mask, d, sp, cfg: ShadowTrimConfig):
         h = _half_contrast(p, pk[-1], b)
         if h < 0:
             continue
-        cuts[j] = float(t[b] - (t[h] - 0.5 * _END_STEP))
+        cuts[j] = round(float(t[b] - (t[h] - 0.5 * _END_STEP)), 2)
         geo[j] = (tip, u, float(t[b]))
     j = int(np.argmax(cuts))
     if cuts[j] < cfg.min_end_cut_px or cuts[1 - j] >= cfg.other_end_max * w or geo[j] is None:
-        return mask, None, 0.0
+        return mask, None, 0.0, tuple(cuts)
     tip, u, t_end = geo[j]
     t_new = max(t_end - cuts[j], -cfg.max_end_cut * w)
     r = 0.5 * w
@@ -350,17 +352,17 @@ def _trim_end(mask, d, sp, cfg: ShadowTrimConfig):
     pts = np.column_stack([cols, rows]).astype(np.float64)
     drop = ((pts - tip) @ u > t_new - r) & (np.hypot(*(pts - centre).T) > r + 0.5)
     if not drop.any():
-        return mask, None, 0.0
+        return mask, None, 0.0, tuple(cuts)
     rows, cols = rows[drop], cols[drop]                 # ... and near that end along the path
     dense_s = np.arange(0.0, cum[-1] + 1e-9, 1.0)
     s_near = dense_s[_nearest_sample(mask.shape, _at(path, cum, dense_s), rows, cols)]
     reach = w - t_new                                   # arc length from the tip that a cut may touch
     near = s_near < reach if j == 0 else s_near > cum[-1] - reach
     if not near.any():
-        return mask, None, 0.0
+        return mask, None, 0.0, tuple(cuts)
     out = mask.copy()
     out[rows[near], cols[near]] = False
     out = _largest(out)
     if not out.any():
-        return mask, None, 0.0
-    return out, j, round(float(t_end - t_new), 2)
+        return mask, None, 0.0, tuple(cuts)
+    return out, j, round(float(t_end - t_new), 2), tuple(cuts)
