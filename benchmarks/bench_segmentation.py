@@ -12,7 +12,8 @@ matched unflagged larvae, overlapping larvae found, FPs per distractor kind,
 FPs on ``--empty`` empty frames, and the segmenter's time on one full
 3072x2048 frame (median of 7, segmenters taking turns, ``--threads`` OpenCV threads).
 ``--stereo`` also runs the full `pestloc.pipeline.Locator` (hole check on
-and off) on the default scenes. ``--compare-nir OLD_NIR.py`` also scores
+and off) on the default scenes, and prints the 3D error on the unflagged
+larvae it detects, with and without the shadow trim of the `nir` masks. ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
 so that timings on a loaded machine compare. Tuning used seeds 0-39;
 report on 1000+.
@@ -67,6 +68,31 @@ def _evaluate(scenes, results, *, ap=False) -> dict:
     return dict(det=rep["detection"], fp_kinds=rep["fp_on_distractors"], seg=rep.get("segmentation") or {},
                 miou=float(np.mean(ious)) if ious else float("nan"),
                 ovl=(sum(t["match"] == "tp" for t in ovl), len(ovl)))
+
+
+def _print_3d(name, scenes, results) -> None:
+    """3D error of the pipeline on the unflagged larvae it detects (mask IoU >= 0.5) and may fire at.
+
+    Over located targets without a blocking flag (`pestloc.pipeline.BLOCKING_FLAGS`), as issue #5's
+    goals are stated for the true masks (benchmarks/accuracy_truth.py).
+    """
+    from pestloc.evaluation import EvaluationConfig, SceneTruth, evaluate
+    from pestloc.pipeline import BLOCKING_FLAGS
+    truths = [SceneTruth(f"s{i}", s["gt"], s["inst"]) for i, s in enumerate(scenes)]
+    rep = evaluate(truths, results, config=EvaluationConfig(compute_ap=False))
+    flags = {(f"s{i}", t["id"]): set(t["flags"]) for i, r in enumerate(results) for t in r["targets"]}
+    tp = [t for t in rep["per_target"] if t["match"] == "tp" and not t["flags"]]
+    used = [t for t in tp if t["error_mm"] is not None and not BLOCKING_FLAGS & flags[(t["scene"], t["target_id"])]]
+    err = np.array([t["error_mm"] for t in used])
+    if not len(err):
+        print(f"3D, {name}: no located unflagged larva")
+        return
+    n3 = np.linalg.norm(err, axis=1)
+    m = np.abs(err).mean(axis=0)
+    print(f"3D, {name}: {len(err)} located of {len(tp)} detected unflagged larvae "
+          f"(of {sum(1 for s in scenes for g in s['gt']['larvae'] if not g['flags'])}); mean |dX| / |dY| / |dZ| "
+          f"{m[0]:.3f} / {m[1]:.3f} / {m[2]:.3f} mm, max 3D {n3.max():.2f} mm, {int((n3 > 1).sum())} above 1 mm: "
+          + ", ".join(f"scene {t['scene']} larva {t['gt_id']} {e:.2f} mm" for t, e in zip(used, n3) if e > 1))
 
 
 def _time_interleaved(pairs, reps=7) -> list[float]:
@@ -160,6 +186,7 @@ def main() -> None:
         from pestloc.rectification import StereoRig
         from pestloc.results import to_result_dict
         from pestloc.synthetic import roi_calibration
+        from pestloc.segmentation.nir import NirConfig
         rig = StereoRig.from_calibration(roi_calibration(cal, roi))
         scenes = sets["default"]
         for hole in (False, True):
@@ -169,6 +196,11 @@ def main() -> None:
             det = r["det"]
             print(f"pipeline nir, hole check {'on ' if hole else 'off'}: F1 {det['f1'] or 0:.3f} "
                   f"prec {det['precision'] or 0:.3f} rec {det['recall'] or 0:.3f} fp {det['fp']} {r['fp_kinds']}")
+            if hole == LocatorConfig().hole_check:            # the default pipeline, as users run it
+                _print_3d("nir", scenes, res)
+        untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
+        loc = Locator(rig, segmenter=untrimmed)
+        _print_3d("nir, no shadow trim", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
 
 
 if __name__ == "__main__":
