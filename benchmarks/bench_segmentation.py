@@ -1,6 +1,6 @@
 """Classical segmenters (otsu, nir, hsv) on generator scenes: detection, FP per distractor kind, speed.
 
-Run: ``.venv/bin/python benchmarks/bench_segmentation.py [--seeds 1000 1060] [--empty 60]
+Run: ``.venv/bin/python benchmarks/bench_segmentation.py [--seeds 1000 1110] [--empty 60]
 [--cache /tmp/segcache] [--stereo]``.
 
 Scenes are ROI renders at full pixel scale (``--roi``, default the central
@@ -110,7 +110,8 @@ def _time_interleaved(pairs, reps=7) -> list[float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, nargs=2, default=(1000, 1060), help="first and last+1 seed")
+    ap.add_argument("--seeds", type=int, nargs=2, default=(1000, 1110),
+                    help="first and last+1 seed (default: 110 scenes, 312 larvae on default)")
     ap.add_argument("--empty", type=int, default=60, help="empty default frames (seeds 2000+)")
     ap.add_argument("--colour", type=int, default=30, help="colour scenes for hsv (seeds 3000+)")
     ap.add_argument("--roi", type=int, nargs=4, default=(768, 512, 1536, 1024))

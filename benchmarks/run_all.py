@@ -30,6 +30,7 @@ ROOT = HERE.parent
 ORDER = ("thinning", "matching", "synth", "segmentation")  # known scripts first, then the others
 QUICK_ARGS = {"thinning": ["--n", "10", "--repeat", "3"], "matching": ["--targets", "8", "--repeats", "1"],
               "synth": ["--pairs", "1"], "segmentation": ["--seeds", "1000", "1010", "--empty", "10", "--colour", "5"]}
+FULL_ARGS = {"segmentation": ["--stereo", "--maskrcnn", "shipped", "--ap"]}   # the README's segmentation table
 
 
 def scripts() -> list[tuple[str, Path]]:
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, path in scripts():
         if only is None or name in only:
             jobs.append((f"benchmarks/{path.name}", [sys.executable, str(path)]
-                         + (QUICK_ARGS.get(name, []) if args.quick else [])))
+                         + (QUICK_ARGS.get(name, []) if args.quick else FULL_ARGS.get(name, []))))
     if only is None or "bench" in only:
         cmd = [sys.executable, "-m", "pestloc.cli", "bench", "--out", str(args.out)]
         cmd += ["--quick"] if args.quick else []

@@ -127,22 +127,46 @@ def trim_cast_shadow(mask: NDArray[np.bool_], darkness: NDArray,
     if not mask.any():
         return mask, ShadowTrim()
     d = np.asarray(darkness, dtype=np.float32)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    y0, x0 = max(int(rows[0]) - 2, 0), max(int(cols[0]) - 2, 0)
+    win = (slice(y0, int(rows[-1]) + 3), slice(x0, int(cols[-1]) + 3))
+    m = mask[win]                        # the mask's own box (+2 px): the window's margins cost time
+    off = np.array([x0, y0], np.float64)
+    sp = _body_path(m)
+    if sp is None:
+        return mask, ShadowTrim()
+    out, side, side_px = _trim_side(m, d, sp, config, off)
+    if side:
+        sp = _body_path(out)
+    if sp is None:
+        trim = ShadowTrim(side, side_px)
+    else:
+        out, end, cut, overhang = _trim_end(out, d, sp, config, off, mask.shape)
+        trim = ShadowTrim(side, side_px, end, cut, overhang)
+    if out is m:
+        return mask, trim
+    full = np.zeros_like(mask)
+    full[win] = out
+    return full, trim
+
+
+@dataclass(frozen=True)
+class _Path:
+    path_xy: NDArray[np.float64]         # in the mask's pixels
+    arclength_px: NDArray[np.float64]
+    body_width_px: float
+
+
+def _body_path(mask: NDArray[np.bool_]) -> _Path | None:
+    """The strike point's body path of a mask, or None when the mask is flagged (curled, fragmented,
+    too small) or too short."""
     try:
         sp = strike_point(mask)
     except ValueError:
-        return mask, ShadowTrim()
+        return None
     if sp.flags or sp.body_length_px < 2 * sp.body_width_px:
-        return mask, ShadowTrim()
-    out, side, side_px = _trim_side(mask, d, sp, config)
-    if side:
-        try:
-            sp = strike_point(out)
-        except ValueError:
-            return mask, ShadowTrim()
-        if sp.flags or sp.body_length_px < 2 * sp.body_width_px:
-            return out, ShadowTrim(side, side_px)
-    out, end, cut, overhang = _trim_end(out, d, sp, config)
-    return out, ShadowTrim(side, side_px, end, cut, overhang)
+        return None
+    return _Path(sp.path_xy, sp.arclength_px, float(sp.body_width_px))
 
 
 def _largest(m: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -267,7 +291,7 @@ def _side_profiles(prof, inside, k0, prom):  # pragma: no cover - numba
     return e, edge
 
 
-def _trim_side(mask, d, sp, cfg: ShadowTrimConfig):
+def _trim_side(mask, d, sp, cfg: ShadowTrimConfig, off):
     path, cum, w = sp.path_xy, sp.arclength_px, sp.body_width_px
     s = np.arange(0.6 * w, cum[-1] - 0.6 * w, 1.0)
     if len(s) < 5:
@@ -279,7 +303,7 @@ def _trim_side(mask, d, sp, cfg: ShadowTrimConfig):
     half_span = 1.5 * w + 3
     t = np.arange(-half_span, half_span + 1e-9, _LAT_STEP)
     P = c[:, None, :] + t[None, :, None] * nrm[:, None, :]
-    prof = _sample(d, P)
+    prof = _sample(d, P + off)
     inside = _sample(mask.astype(np.float32), P, cv2.BORDER_CONSTANT) > 0.5
     e_idx, edge_idx = _side_profiles(prof, inside, len(t) // 2, cfg.peak_prominence)
     e = e_idx * _LAT_STEP                        # rim-to-edge distance, px: (-normal side, +normal side)
@@ -310,14 +334,14 @@ def _trim_side(mask, d, sp, cfg: ShadowTrimConfig):
     return out, side, int(mask.sum() - out.sum())
 
 
-def _trim_end(mask, d, sp, cfg: ShadowTrimConfig):
+def _trim_end(mask, d, sp, cfg: ShadowTrimConfig, off, full_shape):
     path, cum, w = sp.path_xy, sp.arclength_px, sp.body_width_px
-    H, W = mask.shape
+    H, W = full_shape
     cuts, geo = [0.0, 0.0], [None, None]
     t = np.arange(-cfg.end_span * w, 0.5 * w + 1e-9, _END_STEP)
     k0 = int(np.argmin(np.abs(t)))
     for j, tip in enumerate((path[0], path[-1])):
-        if not (2 <= tip[0] <= W - 3 and 2 <= tip[1] <= H - 3):
+        if not (2 <= tip[0] + off[0] <= W - 3 and 2 <= tip[1] + off[1] <= H - 3):
             continue                                    # on the image border: a cut larva, not a shadow
         inner = _at(path, cum, np.array([w if j == 0 else cum[-1] - w]))[0]
         u = tip - inner
@@ -325,7 +349,7 @@ def _trim_end(mask, d, sp, cfg: ShadowTrimConfig):
             continue
         u = u / np.linalg.norm(u)
         P = tip[None] + t[:, None] * u[None]
-        p = _sample(d, P)
+        p = _sample(d, P + off)
         m = _sample(mask.astype(np.float32), P, cv2.BORDER_CONSTANT) > 0.5
         if m[k0]:                                       # the last inside sample of the run through the tip
             b = len(t) - 1 if m[k0:].all() else k0 + int(np.argmin(m[k0:])) - 1
