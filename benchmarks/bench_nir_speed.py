@@ -1,7 +1,7 @@
 """Speed of the `nir` segmenter on full 3072x2048 frames: per frame, per stage, against plain Otsu.
 
 Run: ``.venv/bin/python benchmarks/bench_nir_speed.py [--scenes 3] [--repeats 7] [--threads 2]
-[--cache ~/.cache/pestloc-bench] [--compare-nir OLD_NIR.py]``.
+[--cache ~/.cache/pestloc-bench] [--compare-nir OLD_NIR.py] [--no-locate]``.
 
 The frames are the left images of ``pestloc bench``'s stage scenes (preset
 ``default``, 5 larvae, seeds 0..``--scenes``-1, shared cache). Each
@@ -13,6 +13,9 @@ measured in the same run, and the bare reference ``otsu-cc`` (the same
 blur, threshold and ``connectedComponentsWithStats``, without building
 instances) with the ratio to it. ``--compare-nir`` also times
 another version of the nir module (e.g. a copy of the old one).
+
+Last, the whole ``Locator.locate`` of the same pairs is timed with
+``nir`` and with ``nir`` without its shadow trim, taking turns.
 
 The stage table times the nir segmenter's own functions (inclusive: a
 function's time contains the functions it calls) with wrappers, in
@@ -112,6 +115,8 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("~/.cache/pestloc-bench"), help="scene cache folder")
     ap.add_argument("--compare-nir", type=Path, default=None, metavar="NIR_PY",
                     help="another version of nir.py, timed in the same run (nir-cmp)")
+    ap.add_argument("--no-locate", action="store_true",
+                    help="skip timing the whole Locator.locate with and without the shadow trim")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
     from pestloc import benchmark as bm
@@ -156,6 +161,34 @@ def main() -> None:
         print(f"  {'stage':<32}{'ms/frame':>10}{'calls/frame':>13}")
         for stage, t, calls in _stages(m, frames, scale, args.repeats):
             print(f"  {stage:<32}{t:>10.2f}{calls:>13.1f}")
+    if not args.no_locate:
+        _time_locate(scenes, scale, args.repeats)
+
+
+def _time_locate(scenes, scale, repeats: int) -> None:
+    """Whole `Locator.locate` per pair (images in memory: no decoding), `nir` with and without its
+    shadow trim taking turns; the trimmed masks are smaller, so the matching costs less."""
+    from pestloc.pipeline import Locator
+    from pestloc.rectification import StereoRig
+    from pestloc.segmentation.nir import NirConfig, NirSegmenter
+    rig = StereoRig.from_calibration(scenes[0].calib)
+    locs = {"nir": Locator(rig, segmenter=NirSegmenter(scale=scale)),
+            "nir, no shadow trim": Locator(rig, segmenter=NirSegmenter(NirConfig(shadow_trim=None), scale=scale))}
+    total, seg = defaultdict(list), defaultdict(list)
+    for loc in locs.values():
+        for s in scenes:
+            loc.locate(s.left, s.right)                      # warm-up (JIT kernels, caches)
+    for _ in range(repeats):
+        for s in scenes:
+            for name, loc in locs.items():
+                t = time.perf_counter()
+                det = loc.locate(s.left, s.right)
+                total[name].append((time.perf_counter() - t) * 1e3)
+                seg[name].append(det.timings_ms["segment"])
+    print(f"\nLocator.locate per pair ({len(scenes)} pairs x {repeats}, taking turns), median [min-max] ms:")
+    for name in locs:
+        print(f"  {name:<22} total {np.median(total[name]):6.1f} [{min(total[name]):.1f}-{max(total[name]):.1f}]"
+              f"   segment {np.median(seg[name]):6.1f}")
 
 
 if __name__ == "__main__":
