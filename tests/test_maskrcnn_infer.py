@@ -115,6 +115,40 @@ def test_a_thin_diagonal_body_pastes_back_onto_itself():
     assert (full & truth).sum() / (full | truth).sum() > 0.85
 
 
+class ShortBoxRunner(BarRunner):
+    """Like `BarRunner`, but every box stops `short` px before the body's right end (a box regressed
+    too short), and so does its mask."""
+
+    def __init__(self, short, M=56):
+        super().__init__(M)
+        self.short = short
+
+    def __call__(self, crop):
+        import cv2
+        self.calls += 1
+        dark = crop[0, 0] < 120
+        n, lab, st, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8))
+        boxes = np.array([[x, y, x + w - self.short, y + h] for x, y, w, h, _ in st[1:]], np.float32).reshape(-1, 4)
+        masks = np.array([roi_sample(lab == k + 1, b, self.M) for k, b in enumerate(boxes)], np.float32)
+        return boxes, np.full(len(boxes), 0.9, np.float32), masks.reshape(-1, self.M, self.M)
+
+
+def test_a_mask_cut_by_a_short_box_grows_back_to_the_body_end():
+    img = bar_image()
+    truth = img < 120
+    ious = {}
+    for extend in (False, True):
+        seg = MaskRcnnSegmenter(runner=ShortBoxRunner(10), scale=SCALE,
+                                config=MaskRcnnConfig(refine=False, extend_cut_ends=extend))
+        out = seg.segment(img)
+        assert len(out) == 1
+        full = out[0].full_mask(img.shape[:2])
+        ious[extend] = (full & truth).sum() / (full | truth).sum()
+        if extend:
+            assert np.flatnonzero(full.any(axis=0))[-1] >= np.flatnonzero(truth.any(axis=0))[-1] - 1
+    assert ious[False] < 0.95 and ious[True] > 0.99, ious      # measured 0.944 and 0.999
+
+
 def test_registry_and_bad_model_files(tmp_path):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not a model")
@@ -129,6 +163,8 @@ def test_config_validation():
         MaskRcnnConfig(score_threshold=1.5)
     with pytest.raises(ValueError, match="margin_px"):
         CropLayout(margin_px=200)
+    with pytest.raises(ValueError, match="extend_reach"):
+        MaskRcnnConfig(extend_reach=0)
 
 
 def test_shipped_model_segments_generated_larvae():

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from ..errors import InputError
 from ..learn.crops import CropLayout, ProposalConfig, layout_crops, propose
 from ..types import Instance
+from .shadow import trim_cast_shadow
 from .base import ScaleHint
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "maskrcnn_lite.onnx"
@@ -49,6 +50,9 @@ class MaskRcnnConfig:
     refine_fraction: float = 0.5         # darker than this share of the body's darkness level
     refine_reach_px: int = 3             # refined mask stays within this of the network's mask
     refine_min_iou: float = 0.6          # otherwise the network's mask is kept
+    extend_cut_ends: bool = True         # a mask cut flat by its own box (the box was short) grows on
+                                         # into the image past that box side
+    extend_reach: float = 0.6            # ... by at most this many body widths
     merge_overlap: float = 0.5           # intersection / smaller area above this: one larva
     mosaic: bool = True                  # one network call per frame (False: one per crop)
     mosaic_gap_px: int = 32              # leaf-grey gap between crops packed into one network input
@@ -62,6 +66,8 @@ class MaskRcnnConfig:
             v = getattr(self, name)
             if v is not None and not 0 < v < 1:
                 raise ValueError(f"`{name}` must be in (0, 1), got {v}")
+        if not (np.isfinite(self.extend_reach) and 0 < self.extend_reach <= 3):
+            raise ValueError(f"`extend_reach` must be in (0, 3] body widths, got {self.extend_reach}")
 
 
 class OnnxRunner:
@@ -153,6 +159,8 @@ class MaskRcnnSegmenter:
         else:
             dets = [d for c in crops for d in self._run_mosaic(grey, c[None])]
         merged = self._merge(dets)
+        if cfg.extend_cut_ends:
+            merged = [self._extend(grey, d) for d in merged]
         if cfg.refine:
             merged = [self._refine(grey, d) for d in merged]
         self.last_stats = {"proposals": int(len(boxes)), "crops": int(len(crops)),
@@ -222,6 +230,72 @@ class MaskRcnnSegmenter:
                or (bx1 >= cw - e and x1 < W) or (by1 >= ch - e and y1 < H))
         return {"mask": m, "offset": (x0 + bx0, y0 + by0), "score": score, "cut": bool(cut),
                 "crop": (x0, y0, x1, y1)}
+
+    def _extend(self, grey: NDArray[np.uint8], d: dict) -> dict:
+        """Grow a mask past the sides of its box that cut it flat (a box too short for the body).
+
+        A rounded end touches its box side over a few pixels, a flank lying
+        along it over much more than the body's width; a body cut by its box
+        touches it over about its width. Past such a side (not on the image
+        border), pixels darker than half the body's darkness level (as
+        `_refine`), connected to the mask and within ``extend_reach`` body
+        widths of that side, are added, and the grown end is cut back where
+        the body's rim ends (`trim_cast_shadow`: the growth runs on into the
+        larva's end shadow, or stops square at the strip's far edge).
+        """
+        cfg = self.config
+        m = d["mask"]
+        ox, oy = d["offset"]
+        H, W = grey.shape
+        h, w = m.shape
+        if h < 3 or w < 3:
+            return d
+        width = 2.0 * float(cv2.distanceTransform(np.pad(m, 1).astype(np.uint8), cv2.DIST_L2, 3).max())
+        reach = int(np.ceil(cfg.extend_reach * width))
+        runs = {"left": m[:, 0], "right": m[:, -1], "top": m[0], "bottom": m[-1]}
+        at_border = {"left": ox == 0, "right": ox + w >= W, "top": oy == 0, "bottom": oy + h >= H}
+        # a cut end meets the side over about a body width; a flank lying along it, over much more
+        sides = [k for k, v in runs.items()
+                 if max(3, 0.6 * width) <= int(v.sum()) <= 1.6 * width and not at_border[k]]
+        if not sides or reach < 2:
+            return d
+        pad = reach + 8
+        X0, Y0 = max(ox - pad, 0), max(oy - pad, 0)
+        X1, Y1 = min(ox + w + pad, W), min(oy + h + pad, H)
+        s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), 1.0).astype(np.float32)
+        big = np.zeros(s.shape, bool)
+        bx, by = ox - X0, oy - Y0
+        big[by:by + h, bx:bx + w] = m
+        ring = cv2.dilate(big.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (15, 15))) > 0
+        outside = ring & ~big
+        leaf = float(np.percentile(s[outside], 75)) if outside.sum() >= 10 else 0.0
+        if leaf <= 1:
+            return d
+        dark = (leaf - s) / leaf
+        level = float(np.percentile(dark[big], 75))
+        if level <= 0.05:
+            return d
+        allowed = big.copy()
+        for k in sides:                      # the strip past that side, over the run's extent (+ reach)
+            idx = np.flatnonzero(runs[k])
+            if k in ("left", "right"):
+                r0, r1 = max(by + idx[0] - reach, 0), by + idx[-1] + reach + 1
+                c0, c1 = (max(bx - reach, 0), bx) if k == "left" else (bx + w, bx + w + reach)
+            else:
+                c0, c1 = max(bx + idx[0] - reach, 0), bx + idx[-1] + reach + 1
+                r0, r1 = (max(by - reach, 0), by) if k == "top" else (by + h, by + h + reach)
+            allowed[r0:r1, c0:c1] = True
+        cand = ((dark >= 0.5 * level) & allowed) | big
+        n, lab = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
+        hits = np.bincount(lab[big], minlength=n)
+        hits[0] = 0
+        new = lab == int(np.argmax(hits))
+        if int(new.sum()) <= int(big.sum()):
+            return d
+        # the growth stops at the strip's far edge or runs on into the larva's end shadow: cut it
+        # back where the body's rim ends, with a round cap (the `nir` masks' shadow trim)
+        new, _ = trim_cast_shadow(new, dark)
+        return dict(d, mask=new, offset=(X0, Y0), extended=sides)
 
     def _merge(self, dets: list[dict]) -> list[dict]:
         """One detection per larva: uncut before cut, then by score; overlapping ones are absorbed."""
