@@ -13,7 +13,8 @@ FPs on ``--empty`` empty frames, and the segmenter's time on one full
 3072x2048 frame (median of 7, segmenters taking turns, ``--threads`` OpenCV threads).
 ``--stereo`` also runs the full `pestloc.pipeline.Locator` (hole check on
 and off) on the default scenes, and prints the 3D error on the unflagged
-larvae it detects, with and without the shadow trim of the `nir` masks. ``--compare-nir OLD_NIR.py`` also scores
+larvae it detects, with and without the shadow trim of the `nir` masks (and
+with ``--maskrcnn``, with and without growing its box-cut mask ends). ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
 so that timings on a loaded machine compare. Tuning used seeds 0-39;
 report on 1000+.
@@ -202,6 +203,15 @@ def main() -> None:
         untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
         loc = Locator(rig, segmenter=untrimmed)
         _print_3d("nir, no shadow trim", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
+        if "maskrcnn" in segs:
+            from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
+            for name, seg in (("maskrcnn", segs["maskrcnn"]),
+                              ("maskrcnn, cut ends not grown", MaskRcnnSegmenter(
+                                  None if args.maskrcnn == "shipped" else args.maskrcnn,
+                                  config=MaskRcnnConfig(extend_cut_ends=False),
+                                  scale=ScaleHint(cal.left.fx, (400.0, 600.0)), threads=args.threads))):
+                loc = Locator(rig, segmenter=seg)
+                _print_3d(name, scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
 
 
 if __name__ == "__main__":
