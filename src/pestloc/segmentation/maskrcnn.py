@@ -289,7 +289,8 @@ class MaskRcnnSegmenter:
         n, lab = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
         hits = np.bincount(lab[big], minlength=n)
         hits[0] = 0
-        new = lab == int(np.argmax(hits))
+        new = lab == int(np.argmax(hits))   # the main piece (measured: keeping stray pieces of the network's
+                                            # mask too made one more target `fragmented`, 114 vs 115 located)
         if int(new.sum()) <= int(big.sum()):
             return d
         # the growth stops at the strip's far edge or runs on into the larva's end shadow: cut it

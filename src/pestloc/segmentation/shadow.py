@@ -101,8 +101,9 @@ def trim_cast_shadow(mask: NDArray[np.bool_], darkness: NDArray,
     Returns
     -------
     mask : (H, W) ndarray of bool
-        The trimmed mask (the input itself when nothing was cut), one
-        8-connected piece.
+        The trimmed mask (the input itself when nothing was cut); a trimmed
+        mask is one 8-connected piece (a mask in several pieces is flagged
+        `fragmented` by the strike-point rules and comes back as it was).
     trim : ShadowTrim
 
     Examples
@@ -122,11 +123,11 @@ def trim_cast_shadow(mask: NDArray[np.bool_], darkness: NDArray,
     (21, (10, 22), True)
     """
     mask = np.asarray(mask, dtype=bool)
-    if mask.ndim != 2 or darkness.shape != mask.shape:
-        raise ValueError(f"`mask` and `darkness` must be 2-D of one shape, got {mask.shape}, {darkness.shape}")
+    d = np.asarray(darkness, dtype=np.float32)
+    if mask.ndim != 2 or d.shape != mask.shape:
+        raise ValueError(f"`mask` and `darkness` must be 2-D of one shape, got {mask.shape}, {d.shape}")
     if not mask.any():
         return mask, ShadowTrim()
-    d = np.asarray(darkness, dtype=np.float32)
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     y0, x0 = max(int(rows[0]) - 2, 0), max(int(cols[0]) - 2, 0)
     win = (slice(y0, int(rows[-1]) + 3), slice(x0, int(cols[-1]) + 3))
@@ -259,6 +260,8 @@ def _half_contrast(p, peak, edge):  # pragma: no cover - numba
     for j in range(n):
         rest[j] = p[peak + step * (j + 1)]
     level = 0.5 * (p[peak] + np.median(rest))
+    if level >= p[peak]:                     # darker past the peak than the peak: no plateau edge
+        return -1
     for j in range(n + 1):
         if p[peak + step * j] < level:
             return peak + step * j
