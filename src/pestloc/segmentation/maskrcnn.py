@@ -259,22 +259,11 @@ class MaskRcnnSegmenter:
                  if max(3, 0.6 * width) <= int(v.sum()) <= 1.6 * width and not at_border[k]]
         if not sides or reach < 2:
             return d
-        pad = reach + 8
-        X0, Y0 = max(ox - pad, 0), max(oy - pad, 0)
-        X1, Y1 = min(ox + w + pad, W), min(oy + h + pad, H)
-        s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), 1.0).astype(np.float32)
-        big = np.zeros(s.shape, bool)
+        win = _darkness_window(grey, d, reach + 8, 7, min_body_px=1)
+        if win is None:
+            return d
+        (X0, Y0), big, dark, level = win
         bx, by = ox - X0, oy - Y0
-        big[by:by + h, bx:bx + w] = m
-        ring = cv2.dilate(big.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (15, 15))) > 0
-        outside = ring & ~big
-        leaf = float(np.percentile(s[outside], 75)) if outside.sum() >= 10 else 0.0
-        if leaf <= 1:
-            return d
-        dark = (leaf - s) / leaf
-        level = float(np.percentile(dark[big], 75))
-        if level <= 0.05:
-            return d
         allowed = big.copy()
         for k in sides:                      # the strip past that side, over the run's extent (+ reach)
             idx = np.flatnonzero(runs[k])
@@ -325,27 +314,12 @@ class MaskRcnnSegmenter:
     def _refine(self, grey: NDArray[np.uint8], d: dict) -> dict:
         """The mask re-cut on the image: darker than half the body's level, near the network's mask."""
         cfg = self.config
-        m = d["mask"]
-        ox, oy = d["offset"]
-        H, W = grey.shape
         r = cfg.refine_reach_px
-        pad = r + 8
-        X0, Y0 = max(ox - pad, 0), max(oy - pad, 0)
-        X1, Y1 = min(ox + m.shape[1] + pad, W), min(oy + m.shape[0] + pad, H)
-        s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), 1.0).astype(np.float32)
-        big = np.zeros(s.shape, np.uint8)
-        big[oy - Y0:oy - Y0 + m.shape[0], ox - X0:ox - X0 + m.shape[1]] = m
-        ring = cv2.dilate(big, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * pad + 1, 2 * pad + 1))) > 0
-        outside = ring & (big == 0)
-        if outside.sum() < 10 or big.sum() < 10:
+        win = _darkness_window(grey, d, r + 8, r + 8, min_body_px=10)
+        if win is None:
             return d
-        leaf = float(np.percentile(s[outside], 75))
-        if leaf <= 1:
-            return d
-        dark = (leaf - s) / leaf
-        level = float(np.percentile(dark[big > 0], 75))
-        if level <= 0.05:
-            return d
+        (X0, Y0), big, dark, level = win
+        big = big.view(np.uint8)
         near = cv2.dilate(big, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) > 0
         cand = ((dark >= cfg.refine_fraction * level) & near).astype(np.uint8)
         n, lab = cv2.connectedComponents(cand, connectivity=8)
@@ -428,3 +402,34 @@ def _union_into(a: dict, b: dict) -> None:
     m[ay - y0:ay - y0 + ah, ax - x0:ax - x0 + aw] |= a["mask"]
     m[by - y0:by - y0 + bh, bx - x0:bx - x0 + bw] |= b["mask"]
     a.update(mask=m, offset=(x0, y0), score=max(a["score"], b["score"]))
+
+
+def _darkness_window(grey: NDArray[np.uint8], d: dict, pad: int, ring_px: int, *, min_body_px: int):
+    """A detection's mask in a window `pad` px around it, and the image's relative darkness there.
+
+    The leaf level is the 75th percentile of the smoothed image in a ring
+    up to `ring_px` around the mask; the body's level the 75th percentile
+    of the darkness inside it. Returns ``((X0, Y0), mask, darkness, level)``
+    in window coordinates, or None when the ring or the mask is too small
+    (< 10 and `min_body_px` pixels), the leaf is black or the body no darker.
+    """
+    m = d["mask"]
+    ox, oy = d["offset"]
+    H, W = grey.shape
+    X0, Y0 = max(ox - pad, 0), max(oy - pad, 0)
+    X1, Y1 = min(ox + m.shape[1] + pad, W), min(oy + m.shape[0] + pad, H)
+    s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), 1.0).astype(np.float32)
+    big = np.zeros(s.shape, bool)
+    big[oy - Y0:oy - Y0 + m.shape[0], ox - X0:ox - X0 + m.shape[1]] = m
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px + 1, 2 * ring_px + 1))
+    outside = (cv2.dilate(big.view(np.uint8), disc) > 0) & ~big
+    if outside.sum() < 10 or big.sum() < min_body_px:
+        return None
+    leaf = float(np.percentile(s[outside], 75))
+    if leaf <= 1:
+        return None
+    dark = (leaf - s) / leaf
+    level = float(np.percentile(dark[big], 75))
+    if level <= 0.05:
+        return None
+    return (X0, Y0), big, dark, level
