@@ -159,9 +159,7 @@ def _nir_records(scenes, nir_config):
             g = gts.get(gid)
             if g is None or g["flags"]:
                 continue
-            m = np.zeros(s.left_instances.shape, bool)
-            (x0, y0), (h, w) = t.instance.offset_xy, t.instance.mask.shape
-            m[y0:y0 + h, x0:x0 + w] = t.instance.mask
+            m = t.instance.full_mask(s.left_instances.shape)
             truth = s.left_instances == gid
             iou = (m & truth).sum() / (m | truth).sum()
             if iou < 0.5:
