@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pestloc.errors import InputError
-from pestloc.learn.crops import CropLayout, ProposalConfig, layout_crops, pad_crop, propose
+from pestloc.learn.crops import CropLayout, ProposalConfig, layout_crops, merge_crops, pad_crop, propose
 from pestloc.segmentation import get as get_segmenter
 from pestloc.segmentation.base import ScaleHint
 from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
@@ -43,6 +43,40 @@ def test_layout_covers_every_box_with_margin_and_tiles_big_ones():
     assert sides.max() <= lay.max_side_px and (sides % lay.multiple_px == 0).all()
     assert len(crops) >= 4                      # the 800 px long box needs several tiles
     assert sum(1 for c in crops if c[0] < 100) == 1   # the small box inside the first crop gets none
+
+
+def test_merged_crops_hold_every_crop_and_cost_less():
+    rng = np.random.default_rng(3)
+    W, H = 1200, 900
+    xy = rng.integers(0, [W - 200, H - 200], size=(40, 2))
+    boxes = np.concatenate([xy, xy + rng.integers(8, 200, size=(40, 2))], axis=1)
+    crops = layout_crops(boxes, (W, H))
+    merged = merge_crops(crops, (W, H), gap_px=32, multiple_px=32, max_side_px=480)
+
+    def cost(c):
+        return int(((c[:, 2] - c[:, 0] + 32) * (c[:, 3] - c[:, 1] + 32)).sum())
+
+    assert 0 < len(merged) < len(crops) and cost(merged) < cost(crops)
+    for c in crops:   # every crop lies whole inside one merged crop: the network sees all it saw
+        assert any(m[0] <= c[0] and m[1] <= c[1] and c[2] <= m[2] and c[3] <= m[3] for m in merged)
+    sides = np.concatenate([merged[:, 2] - merged[:, 0], merged[:, 3] - merged[:, 1]])
+    assert (sides % 32 == 0).all() and sides.max() <= 480
+    assert (merged[:, :2] >= 0).all() and (merged[:, 2] <= W).all() and (merged[:, 3] <= H).all()
+    # far-apart crops stay apart; a single crop is returned as is
+    apart = np.array([[0, 0, 96, 96], [600, 600, 696, 696]])
+    assert merge_crops(apart, (W, H)).tolist() == apart.tolist()
+    assert merge_crops(apart[:1], (W, H)).tolist() == apart[:1].tolist()
+
+
+def test_merged_crops_give_the_same_instance():
+    img = bar_image(x0=100, x1=640, y0=200, y1=214, shape=(480, 1000))
+    on = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False, merge_crops=True))
+    off = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
+    a, b = on.segment(img), off.segment(img)
+    assert len(a) == len(b) == 1
+    assert on.last_stats["crops"] < off.last_stats["crops"]
+    fa, fb = a[0].full_mask(img.shape), b[0].full_mask(img.shape)
+    assert (fa & fb).sum() / (fa | fb).sum() > 0.97
 
 
 def test_pad_crop_pads_to_multiples():

@@ -174,3 +174,56 @@ def pad_crop(grey: NDArray[np.uint8], crop: NDArray, side_multiple: int = 32) ->
     if ph or pw:
         patch = cv2.copyMakeBorder(patch, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
     return np.ascontiguousarray(patch)
+
+
+def merge_crops(crops: NDArray, image_size_wh: tuple[int, int], *, gap_px: int = 32, multiple_px: int = 32,
+                max_side_px: int = 960) -> NDArray[np.int64]:
+    """Overlapping or nearby crops joined into one where that makes the network's input smaller.
+
+    In a mosaic each crop costs its area plus a gap around it, and crops that
+    overlap are computed twice. Two crops are replaced by their bounding
+    rectangle (sides rounded up to `multiple_px`, kept inside the image, no
+    side above `max_side_px`) when that costs no more than the two apart,
+    the cost of a crop being ``(w + gap) * (h + gap)``; the most saving pair
+    first, until no pair saves. A bigger crop shows the network the same
+    pixels with more context, so no region is dropped: the union of the
+    crops only grows.
+
+    Examples
+    --------
+    >>> merge_crops(np.array([[0, 0, 96, 96], [64, 0, 160, 96], [400, 400, 496, 496]]), (640, 640)).tolist()
+    [[0, 0, 160, 96], [400, 400, 496, 496]]
+    """
+    W, H = image_size_wh
+    c = np.asarray(crops, np.int64).reshape(-1, 4).copy()
+    if len(c) < 2:
+        return c
+    q, g = int(multiple_px), int(gap_px)
+
+    def rounded(x0, x1, limit):
+        side = np.minimum(-(-(x1 - x0) // q) * q, limit)
+        a = np.clip(x0, 0, np.maximum(limit - side, 0))
+        return a, a + side
+
+    alive = np.ones(len(c), bool)
+    while True:
+        idx = np.flatnonzero(alive)
+        if len(idx) < 2:
+            break
+        a = c[idx]
+        cost = (a[:, 2] - a[:, 0] + g) * (a[:, 3] - a[:, 1] + g)
+        x0, x1 = rounded(np.minimum(a[:, None, 0], a[None, :, 0]), np.maximum(a[:, None, 2], a[None, :, 2]), W)
+        y0, y1 = rounded(np.minimum(a[:, None, 1], a[None, :, 1]), np.maximum(a[:, None, 3], a[None, :, 3]), H)
+        saving = (cost[:, None] + cost[None, :]) - (x1 - x0 + g) * (y1 - y0 + g)
+        ok = ((x1 - x0) <= max_side_px) & ((y1 - y0) <= max_side_px)
+        # the rounded rectangle must still hold both crops (it may not, where the image is narrow)
+        ok &= ((x0 <= a[:, None, 0]) & (x0 <= a[None, :, 0]) & (x1 >= a[:, None, 2]) & (x1 >= a[None, :, 2])
+               & (y0 <= a[:, None, 1]) & (y0 <= a[None, :, 1]) & (y1 >= a[:, None, 3]) & (y1 >= a[None, :, 3]))
+        saving = np.where(ok, saving, -1)
+        np.fill_diagonal(saving, -1)
+        i, j = np.unravel_index(int(np.argmax(saving)), saving.shape)
+        if saving[i, j] < 0:
+            break
+        c[idx[i]] = (x0[i, j], y0[i, j], x1[i, j], y1[i, j])
+        alive[idx[j]] = False
+    return c[alive]

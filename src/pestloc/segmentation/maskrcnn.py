@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
-from ..learn.crops import CropLayout, ProposalConfig, layout_crops, propose
+from ..learn.crops import CropLayout, ProposalConfig, layout_crops, merge_crops, propose
 from ..types import Instance
 from .shadow import trim_cast_shadow
 from .base import ScaleHint
@@ -57,6 +57,8 @@ class MaskRcnnConfig:
     mosaic: bool = True                  # one network call per frame (False: one per crop)
     mosaic_gap_px: int = 32              # leaf-grey gap between crops packed into one network input
     mosaic_width_px: int = 1024          # canvas width (wider crops widen it)
+    merge_crops: bool = False            # overlapping / nearby crops joined where that shrinks the canvas:
+                                         # 18 % faster, F1 -0.01 to -0.02 held out (docs/maskrcnn.md)
     min_area_px: int = 40
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     layout: CropLayout = field(default_factory=CropLayout)
@@ -152,6 +154,9 @@ class MaskRcnnSegmenter:
         cfg = self.config
         boxes = propose(grey, cfg.proposals)
         crops = layout_crops(boxes, (W, H), cfg.layout)
+        if cfg.merge_crops and cfg.mosaic:
+            crops = merge_crops(crops, (W, H), gap_px=cfg.mosaic_gap_px, multiple_px=cfg.layout.multiple_px,
+                                max_side_px=cfg.mosaic_width_px - 2 * cfg.mosaic_gap_px)
         if not len(crops):
             dets = []
         elif cfg.mosaic:
