@@ -11,7 +11,8 @@ Prints, all measured in this run on generator scenes (synthetic):
    the reference's ResNet50-FPN at 1024 px long side and the lite network on
    the whole frame at full and at half resolution; ratios against the
    ONNX crop-based path;
-2. mask quality with and without the refinement against the image (COCO
+2. mask quality with and without the refinement against the image, and with
+   the crops merged (``merge_crops``, which is also timed in 1.) (COCO
    mask AP, AP75, mean IoU of matched larvae) on ``--scenes`` default scenes
    (seeds 1000+, the held-out set of bench_segmentation.py);
 3. torch vs ONNX Runtime: per-detection mask IoU over the same scenes.
@@ -62,7 +63,10 @@ def main() -> None:
     full = _load_or_make(args.cache, "full", PRESETS["default"], 5000, None, n_larvae=5)["left"]
     onnx_seg = MaskRcnnSegmenter(args.model, scale=scale, threads=args.threads)
     print(f"model: {args.model or 'shipped'}; {onnx_seg.model_info.get('summary', '')}")
-    rows = [("crops, ONNX Runtime", lambda: onnx_seg.segment(full))]
+    merged_seg = MaskRcnnSegmenter(args.model, scale=scale, threads=args.threads,
+                                   config=replace(onnx_seg.config, merge_crops=True))
+    rows = [("crops, ONNX Runtime", lambda: onnx_seg.segment(full)),
+            ("crops joined where they overlap (merge_crops=True), ONNX Runtime", lambda: merged_seg.segment(full))]
     torch_seg = None
     if args.checkpoint is not None:
         import torch
@@ -98,14 +102,16 @@ def main() -> None:
 
     scenes = [_load_or_make(args.cache, "test_default", PRESETS["default"], s, (768, 512, 1536, 1024))
               for s in range(1000, 1000 + args.scenes)]
-    print(f"\nmask refinement, {len(scenes)} default scenes (seeds 1000-{999 + len(scenes)}), ROI 1536x1024")
+    print(f"\nmask refinement and crop merging, {len(scenes)} default scenes (seeds 1000-{999 + len(scenes)}), "
+          "ROI 1536x1024")
     print(f"{'masks':<22} {'F1':>6} {'AP':>6} {'AP50':>6} {'AP75':>6} {'mIoU':>6}")
-    for refine in (False, True):
+    for name, change in (("network (56x56)", {}), ("refined on the image", {"refine": True}),
+                         ("crops merged", {"merge_crops": True})):
         seg = MaskRcnnSegmenter(args.model, scale=scale, threads=args.threads,
-                                config=replace(onnx_seg.config, refine=refine))
+                                config=replace(onnx_seg.config, **change))
         r = _evaluate(scenes, [_result(seg.segment(s["left"]), s["inst"].shape) for s in scenes], ap=True)
         a = {k: v or 0.0 for k, v in r["seg"].items()}
-        print(f"{'refined on the image' if refine else 'network (56x56)':<22} {r['det']['f1'] or 0:>6.3f} {a['ap']:>6.3f} "
+        print(f"{name:<22} {r['det']['f1'] or 0:>6.3f} {a['ap']:>6.3f} "
               f"{a['ap50']:>6.3f} {a['ap75']:>6.3f} {r['miou']:>6.3f}")
     if torch_seg is not None:
         from pestloc.learn.export import mask_iou_pairs
