@@ -183,9 +183,10 @@ def merge_crops(crops: NDArray, image_size_wh: tuple[int, int], *, gap_px: int =
     In a mosaic each crop costs its area plus a gap around it, and crops that
     overlap are computed twice. Two crops are replaced by their bounding
     rectangle (sides rounded up to `multiple_px`, kept inside the image, no
-    side above `max_side_px`) when that costs no more than the two apart,
-    the cost of a crop being ``(w + gap) * (h + gap)``; the most saving pair
-    first, until no pair saves. A bigger crop shows the network the same
+    side above `max_side_px`) when that costs less than the two apart, the
+    cost of a crop being ``(w + gap) * (h + gap)``; the most saving pair
+    first, until no pair saves. Crops must lie inside the image (as
+    `layout_crops` makes them); then a joined rectangle holds both. A bigger crop shows the network the same
     pixels with more context, so no region is dropped: the union of the
     crops only grows.
 
@@ -205,25 +206,41 @@ def merge_crops(crops: NDArray, image_size_wh: tuple[int, int], *, gap_px: int =
         a = np.clip(x0, 0, np.maximum(limit - side, 0))
         return a, a + side
 
-    alive = np.ones(len(c), bool)
-    while True:
-        idx = np.flatnonzero(alive)
-        if len(idx) < 2:
-            break
-        a = c[idx]
-        cost = (a[:, 2] - a[:, 0] + g) * (a[:, 3] - a[:, 1] + g)
-        x0, x1 = rounded(np.minimum(a[:, None, 0], a[None, :, 0]), np.maximum(a[:, None, 2], a[None, :, 2]), W)
-        y0, y1 = rounded(np.minimum(a[:, None, 1], a[None, :, 1]), np.maximum(a[:, None, 3], a[None, :, 3]), H)
-        saving = (cost[:, None] + cost[None, :]) - (x1 - x0 + g) * (y1 - y0 + g)
+    def joined(i, j):
+        """Rounded bounding rectangles of crop(s) `i` with crops `j` and the cost saved."""
+        x0, x1 = rounded(np.minimum(c[i, 0], c[j, 0]), np.maximum(c[i, 2], c[j, 2]), W)
+        y0, y1 = rounded(np.minimum(c[i, 1], c[j, 1]), np.maximum(c[i, 3], c[j, 3]), H)
+        saving = cost[i] + cost[j] - (x1 - x0 + g) * (y1 - y0 + g)
         ok = ((x1 - x0) <= max_side_px) & ((y1 - y0) <= max_side_px)
-        # the rounded rectangle must still hold both crops (it may not, where the image is narrow)
-        ok &= ((x0 <= a[:, None, 0]) & (x0 <= a[None, :, 0]) & (x1 >= a[:, None, 2]) & (x1 >= a[None, :, 2])
-               & (y0 <= a[:, None, 1]) & (y0 <= a[None, :, 1]) & (y1 >= a[:, None, 3]) & (y1 >= a[None, :, 3]))
-        saving = np.where(ok, saving, -1)
-        np.fill_diagonal(saving, -1)
-        i, j = np.unravel_index(int(np.argmax(saving)), saving.shape)
-        if saving[i, j] < 0:
+        return np.stack([x0, y0, x1, y1], axis=-1), np.where(ok, saving, -1)
+
+    n = len(c)
+    alive = np.ones(n, bool)
+    cost = (c[:, 2] - c[:, 0] + g) * (c[:, 3] - c[:, 1] + g)
+    idx = np.arange(n)
+    _, saving = joined(idx[:, None], idx[None, :])
+    np.fill_diagonal(saving, -1)
+    best = np.argmax(saving, axis=1)             # per row: the best partner and its saving
+    best_val = saving[idx, best]
+    while True:      # one merge per pass; only the merged crop's row and column change
+        i = int(np.argmax(best_val))
+        j = int(best[i])
+        if best_val[i] <= 0:                     # a merge that saves nothing only adds context
             break
-        c[idx[i]] = (x0[i, j], y0[i, j], x1[i, j], y1[i, j])
-        alive[idx[j]] = False
+        rect, _ = joined(np.array([i]), np.array([j]))
+        c[i] = rect[0]
+        cost[i] = (c[i, 2] - c[i, 0] + g) * (c[i, 3] - c[i, 1] + g)
+        alive[j] = False
+        saving[j, :] = saving[:, j] = -1
+        _, row = joined(np.full(n, i), idx)
+        row[~alive] = -1
+        row[i] = -1
+        saving[i, :] = saving[:, i] = row
+        best_val[j] = -1
+        stale = np.flatnonzero(alive & ((best == i) | (best == j)))
+        stale = np.union1d(stale, [i])
+        best[stale] = np.argmax(saving[stale], axis=1)
+        best_val[stale] = saving[stale, best[stale]]
+        better = alive & (row > best_val)
+        best[better], best_val[better] = i, row[better]
     return c[alive]

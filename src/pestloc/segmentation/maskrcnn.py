@@ -57,7 +57,8 @@ class MaskRcnnConfig:
     mosaic: bool = True                  # one network call per frame (False: one per crop)
     mosaic_gap_px: int = 32              # leaf-grey gap between crops packed into one network input
     mosaic_width_px: int = 1024          # canvas width (wider crops widen it)
-    merge_crops: bool = False            # overlapping / nearby crops joined where that shrinks the canvas:
+    merge_crops: bool = False            # overlapping / nearby crops joined where that shrinks the mosaic
+                                         # (with `mosaic` only):
                                          # 18 % faster, F1 -0.01 to -0.02 held out (docs/maskrcnn.md)
     min_area_px: int = 40
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
