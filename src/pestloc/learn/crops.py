@@ -186,9 +186,9 @@ def merge_crops(crops: NDArray, image_size_wh: tuple[int, int], *, gap_px: int =
     side above `max_side_px`) when that costs less than the two apart, the
     cost of a crop being ``(w + gap) * (h + gap)``; the most saving pair
     first, until no pair saves. Crops must lie inside the image (as
-    `layout_crops` makes them); then a joined rectangle holds both. A bigger crop shows the network the same
-    pixels with more context, so no region is dropped: the union of the
-    crops only grows.
+    `layout_crops` makes them); then a joined rectangle holds both. A
+    bigger crop shows the network the same pixels with more context, so no
+    region is dropped: the union of the crops only grows.
 
     Examples
     --------
@@ -227,8 +227,7 @@ def merge_crops(crops: NDArray, image_size_wh: tuple[int, int], *, gap_px: int =
         j = int(best[i])
         if best_val[i] <= 0:                     # a merge that saves nothing only adds context
             break
-        rect, _ = joined(np.array([i]), np.array([j]))
-        c[i] = rect[0]
+        c[i] = joined(np.array([i]), np.array([j]))[0][0]
         cost[i] = (c[i, 2] - c[i, 0] + g) * (c[i, 3] - c[i, 1] + g)
         alive[j] = False
         saving[j, :] = saving[:, j] = -1
