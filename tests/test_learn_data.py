@@ -15,8 +15,8 @@ from pestloc.cli import main
 from pestloc.errors import InputError
 from pestloc.evaluation import decode_rle
 from pestloc.learn.augment import AugmentConfig, augment, random_affine
-from pestloc.learn.data import (CocoDataset, Sample, boxes_from_masks, labelme_to_coco, load_coco, source_key,
-                                split_by_source, write_coco)
+from pestloc.learn.data import (CocoDataset, Sample, boxes_from_masks, labelme_to_coco, load_coco, merge_datasets,
+                                source_key, split_by_source, write_coco)
 
 LABELME = Path(__file__).parent / "data" / "labelme"
 
@@ -380,3 +380,35 @@ def test_cli_errors(tmp_path, capsys):
     _one_line_error(capsys, "--val")
     assert main(["dataset", "split", str(tmp_path / "x.json"), "--out-dir", str(tmp_path)]) == 2
     _one_line_error(capsys, "x.json", "categories")
+
+
+def test_cli_merge_two_generator_sets_keeps_scenes_apart(tmp_path, generated, capsys):
+    root, _ = generated
+    other = tmp_path / "hard"
+    shutil.copytree(root, other)  # same scene folder names: scene_000 ... in both
+    out = tmp_path / "mix" / "coco.json"
+    assert main(["dataset", "merge", str(root), str(other / "coco_left.json"), "--out", str(out)]) == 0
+    assert "6 images" in capsys.readouterr().out
+    merged = load_coco(out)
+    a, b = load_coco(root / "coco_left.json"), load_coco(other / "coco_left.json")
+    assert len(merged) == 6 and merged.n_instances == a.n_instances + b.n_instances
+    assert len(merged.sources) == 6  # scene_000 of each set is its own group
+    ids = [x["id"] for s in merged.samples for x in s.annotations]
+    assert len(set(ids)) == len(ids) and [s.image_id for s in merged.samples] == [1, 2, 3, 4, 5, 6]
+    for s, t in zip(merged.samples, a.samples + b.samples):  # masks and image files carried over
+        assert s.path == t.path and np.array_equal(s.masks(), t.masks())
+    train, val = split_by_source(merged, 0.5, seed=0)
+    assert not set(train.sources) & set(val.sources)
+    assert main(["dataset", "merge", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+    _one_line_error(capsys, "nothing")
+
+
+def test_merge_keeps_photograph_sources_and_checks_names():
+    a = CocoDataset([Sample(1, "img3.png", Path("/a/img3.png"), 8, 8)])
+    b = CocoDataset([Sample(7, "aug/img3_flip.png", Path("/b/aug/img3_flip.png"), 8, 8)])
+    m = merge_datasets([a, b])
+    assert [s.source for s in m.samples] == ["img3", "img3"]  # copies of one photo stay one group
+    with pytest.raises(ValueError, match="differ"):
+        merge_datasets([a, b], names=["x", "x"])
+    with pytest.raises(ValueError, match="empty"):
+        merge_datasets([])

@@ -1,4 +1,4 @@
-"""``pestloc dataset``: prepare Mask R-CNN training data (LabelMe -> COCO, split, info).
+"""``pestloc dataset``: prepare Mask R-CNN training data (LabelMe -> COCO, merge, split, info).
 
 ``split`` writes ``train.json`` and ``val.json`` whose ``file_name`` entries
 are relative to the output folder (absolute only where no relative path
@@ -15,12 +15,12 @@ import numpy as np
 import typer
 
 from ..errors import InputError
-from ..learn.data import CocoDataset, labelme_to_coco, load_coco, split_by_source, write_coco
+from ..learn.data import CocoDataset, labelme_to_coco, load_coco, merge_datasets, split_by_source, write_coco
 
 log = logging.getLogger(__name__)
 
 dataset_app = typer.Typer(no_args_is_help=True, add_completion=False,
-                          help="Prepare training data for the learned segmenter: LabelMe -> COCO, split, info.")
+                          help="Prepare training data for the learned segmenter: LabelMe -> COCO, merge, split, info.")
 
 
 def register(app: typer.Typer) -> None:
@@ -60,6 +60,24 @@ def split(
                    f"-> {out_dir / (name + '.json')}")
     if not len(valid):
         typer.echo("warning: only one source, val is empty", err=True)
+
+
+@dataset_app.command("merge")
+def merge(
+    inputs: list[Path] = typer.Argument(..., help="COCO JSON files or `pestloc synth` folders (coco_left.json)."),
+    out: Path = typer.Option(..., "--out", help="COCO JSON to write (file names relative to its folder)."),
+) -> None:
+    """Join several COCO files into one, e.g. `default` and `hard` generator sets; scenes keep their own groups."""
+    paths = [p / "coco_left.json" if p.is_dir() else p for p in inputs]
+    for p in paths:
+        if not p.is_file():
+            raise InputError(f"{p}: no such COCO file")
+    names = [p.parent.name or "d" for p in paths]
+    names = [n if names.count(n) == 1 else f"{n}{k}" for k, n in enumerate(names)]
+    merged = merge_datasets([load_coco(p) for p in paths], names=names)
+    write_coco(merged.to_coco(image_root=out.parent), out)
+    typer.echo(f"wrote {out}: {len(merged)} images, {merged.n_instances} instances, {len(merged.sources)} sources "
+               f"from {len(paths)} files")
 
 
 def mask_size_px(mask: np.ndarray) -> tuple[float, float]:

@@ -25,7 +25,7 @@ import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -362,6 +362,47 @@ def write_coco(coco_dict: dict, path: str | os.PathLike) -> None:
         if key not in coco_dict:
             raise ValueError(f"`coco_dict` lacks key {key!r}")
     io.write_json(path, coco_dict)
+
+
+def merge_datasets(datasets: Sequence[CocoDataset], names: Sequence[str] | None = None) -> CocoDataset:
+    """One dataset of several, with fresh image and annotation ids.
+
+    A generator scene's source is its folder as written in the COCO file
+    (``scene_007``), so two `pestloc synth` folders both have a
+    ``scene_000``: those sources are qualified with the dataset's name
+    (``names[k]``, default ``"d{k}"``) so that different scenes never share
+    a split group. Sources of other images (file stems without augmentation
+    suffixes) are kept as they are: copies of one photograph in two files
+    still stay on one side of a split.
+
+    >>> a = CocoDataset([Sample(1, "scene_000/left.png", Path("/a/scene_000/left.png"), 8, 8)])
+    >>> b = CocoDataset([Sample(1, "scene_000/left.png", Path("/b/scene_000/left.png"), 8, 8),
+    ...                  Sample(2, "img3_rot90.png", Path("/b/img3_rot90.png"), 8, 8)])
+    >>> m = merge_datasets([a, b], names=["default", "hard"])
+    >>> [(s.image_id, s.source) for s in m.samples]
+    [(1, 'default/scene_000'), (2, 'hard/scene_000'), (3, 'img3')]
+    """
+    if not datasets:
+        raise ValueError("`datasets` is empty")
+    if names is None:
+        names = [f"d{k}" for k in range(len(datasets))]
+    if len(names) != len(datasets):
+        raise ValueError(f"{len(names)} names for {len(datasets)} datasets")
+    if len(set(names)) != len(names):
+        raise ValueError(f"dataset names must differ, got {list(names)}")
+    samples: list[Sample] = []
+    ann_id = 0
+    for name, ds in zip(names, datasets):
+        for s in ds.samples:
+            image_id = len(samples) + 1
+            anns = []
+            for a in s.annotations:
+                ann_id += 1
+                anns.append({**copy.deepcopy(a), "id": ann_id, "image_id": image_id})
+            scene = _SCENE_DIR.match(PurePosixPath(s.file_name.replace("\\", "/")).parent.name)
+            source = f"{name}/{s.source}" if scene and s.source == source_key(s.file_name) else s.source
+            samples.append(Sample(image_id, s.file_name, s.path, s.width, s.height, anns, source))
+    return CocoDataset(samples, datasets[0].category_name)
 
 
 # ------------------------------------------------------------------ split
