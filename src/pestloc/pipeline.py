@@ -239,7 +239,8 @@ class Locator:
         targets: list[Target] = []
         rejected: list[Instance] = []
         row_offsets = []
-        for inst, d_c in zip(instances, d_centroid):
+        shared = _shared_pixels(instances)
+        for inst, d_c, sh in zip(instances, d_centroid, shared):
             tgt = Target(id=len(targets) + 1, instance=inst, score=float(inst.score))
             if np.isfinite(d_c):
                 tgt.centroid_disparity_px = float(d_c)
@@ -259,6 +260,11 @@ class Locator:
                 tgt.flags.append("no_strike_point")
                 targets.append(tgt)
                 continue
+            if sh is not None:             # crossing larvae (segmentation/crossing.py): masks share pixels
+                tgt.flags.append("overlapping")
+                c, r = (int(round(v)) for v in sp.point_xy)
+                if sh[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2].any():
+                    tgt.flags.append("occluded")  # the strike point lies where the other body may be on top
             off = np.array([x0, y0], float)
             p2d = sp.point_xy + off
             tgt.body_width_px = float(sp.body_width_px)
@@ -931,6 +937,34 @@ def fire_decision(tgt: Target, cfg: LocatorConfig) -> bool:
     width = np.inf if tgt.body_width_mm is None else tgt.body_width_mm
     lateral_ok = 2 * np.hypot(sx, sy) <= min(cfg.spot_radius_mm, width / 2)
     return bool(lateral_ok and 2 * sz <= cfg.z_tolerance_mm)
+
+
+def _shared_pixels(instances: list[Instance]) -> list[NDArray[np.bool_] | None]:
+    """Per instance, its mask pixels that another instance's mask holds too (in its own crop); None if none.
+
+    >>> a = Instance(np.ones((3, 6), bool), (0, 0)); b = Instance(np.ones((6, 2), bool), (4, 0))
+    >>> [None if m is None else int(m.sum()) for m in _shared_pixels([a, b, Instance(np.ones((2, 2), bool), (9, 9))])]
+    [6, 6, None]
+    """
+    out: list[NDArray[np.bool_] | None] = [None] * len(instances)
+    boxes = [(i.offset_xy[0], i.offset_xy[1], i.offset_xy[0] + i.mask.shape[1], i.offset_xy[1] + i.mask.shape[0])
+             for i in instances]
+    for a in range(len(instances)):
+        for b in range(a + 1, len(instances)):
+            x0, y0 = max(boxes[a][0], boxes[b][0]), max(boxes[a][1], boxes[b][1])
+            x1, y1 = min(boxes[a][2], boxes[b][2]), min(boxes[a][3], boxes[b][3])
+            if x1 <= x0 or y1 <= y0:
+                continue
+            (ax, ay), (bx, by) = instances[a].offset_xy, instances[b].offset_xy
+            both = (instances[a].mask[y0 - ay:y1 - ay, x0 - ax:x1 - ax]
+                    & instances[b].mask[y0 - by:y1 - by, x0 - bx:x1 - bx])
+            if not both.any():
+                continue
+            for k, (kx, ky) in ((a, (ax, ay)), (b, (bx, by))):
+                if out[k] is None:
+                    out[k] = np.zeros(instances[k].mask.shape, bool)
+                out[k][y0 - ky:y1 - ky, x0 - kx:x1 - kx] |= both
+    return out
 
 
 def _clip_instance(inst: Instance, H: int, W: int) -> Instance | None:

@@ -21,8 +21,10 @@ regions against the local leaf brightness, in two passes:
    larva, stays open so the curl keeps its band shape), then opened with a
    disc of ``open_fraction`` of the body width, which cuts thin attached
    bands (leaf-edge shadows, veins) and narrow necks between larvae
-   touching end to side; each big piece is a candidate of its own. Two
-   optional splits, off by default because they did not pay on the tuning
+   touching end to side; each big piece is a candidate of its own. An
+   X-shaped mask of two crossing larvae is split into its bodies first
+   (``crossing``, `pestloc.segmentation.crossing`), when each body is larva
+   shaped. Two optional splits, off by default because they did not pay on the tuning
    scenes (docs/segmentation.md): ``touch_fractions`` cuts larvae lying
    side by side along a lighter seam (a watershed from darker cores), and
    ``split_steps`` raises the threshold inside low-res components too big
@@ -62,6 +64,7 @@ from numpy.typing import NDArray
 
 from ..types import Instance
 from .base import ScaleHint, instances_from_labels, to_grey
+from .crossing import CrossingConfig, split_crossing
 from .shadow import ShadowTrimConfig, trim_cast_shadow
 
 
@@ -111,6 +114,8 @@ class NirConfig:
     min_texture: float = 0.035            # high-pass std / background inside the body (bands)
     cue_min_shading: float = -0.1         # a body cue is required: a rim as dark as a lit cylinder's,
     cue_min_texture: float = 0.06         # or clear banded texture (holes showing a lower leaf have neither)
+    crossing: CrossingConfig | None = field(default_factory=CrossingConfig)  # X-shaped masks of two
+                                          # crossing larvae split into bodies (segmentation/crossing.py)
     touch_fractions: tuple[float, ...] = ()  # seam split of touching larvae: core levels, e.g. (0.7, 0.85)
     touch_width_ratio: float = 0.75       # ... kept when the pieces are this much narrower than the whole
     split_step: float = 1.15              # big low-res components: threshold raised by this factor
@@ -396,6 +401,12 @@ class NirSegmenter:
         """
         cfg = self.config
         parts, pre = self._split(mask, open_fraction)
+        if cfg.crossing is not None:
+            bodies = split_crossing(mask, cfg.crossing)
+            if bodies is not None:
+                split = [q for b in bodies for q in self._split(b, open_fraction)[0]]
+                if all(self._shape_ok(_shape(q.view(np.uint8), level)) for q in split):
+                    parts, pre = split, None
         if len(parts) == 1 and cfg.touch_fractions:
             parts = self._split_touching(parts[0], d, level)
         out = []
