@@ -11,6 +11,7 @@ import pytest
 from pestloc.segmentation.base import ScaleHint
 from pestloc.segmentation.crossing import CrossingConfig, split_crossing
 from pestloc.segmentation.nir import NirConfig, NirSegmenter
+from pestloc.skeleton import thin
 
 
 def _capsule(shape, a, b, width):
@@ -75,7 +76,23 @@ def test_what_is_not_a_crossing_is_left_alone():
     assert split_crossing(cross, CrossingConfig(max_bend_deg=20.0, min_margin_deg=10.0)) is None
 
 
+def test_a_bump_near_a_tip_is_pruned_not_its_arm():
+    shape = (240, 240)
+    a = _capsule(shape, (30, 120), (210, 120), 11)
+    b = _capsule(shape, (120, 30), (120, 210), 11)
+    bumped = a | b
+    bumped[109:118, 38:43] = True                        # a bump on the outline 8-13 px from a tip
+    assert thin(bumped).sum() > thin(a | b).sum()          # it grows a spur near that tip
+    out = split_crossing(bumped)
+    assert out is not None and len(out) == 2
+    assert max(_iou(o, a) for o in out) >= 0.85 and max(_iou(o, b) for o in out) >= 0.85
+
+
 def test_config_and_input_validated():
+    with pytest.raises(ValueError, match="max_solidity"):
+        CrossingConfig(max_solidity=0)
+    with pytest.raises(TypeError, match="crossing"):
+        NirConfig(crossing={"max_bend_deg": 30})
     with pytest.raises(ValueError, match="max_bend_deg"):
         CrossingConfig(max_bend_deg=120)
     with pytest.raises(ValueError, match="tangent_widths"):

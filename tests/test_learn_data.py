@@ -401,6 +401,10 @@ def test_cli_merge_two_generator_sets_keeps_scenes_apart(tmp_path, generated, ca
     assert not set(train.sources) & set(val.sources)
     assert main(["dataset", "merge", str(tmp_path / "nothing"), "--out", str(out)]) == 2
     _one_line_error(capsys, "nothing")
+    assert main(["dataset", "merge", str(root), str(root / "coco_left.json"), "--out", str(out)]) == 2
+    _one_line_error(capsys, "the same COCO file")
+    assert main(["dataset", "merge", str(out.parent), str(root), "--out", str(tmp_path / "again.json")]) == 0
+    assert len(load_coco(tmp_path / "again.json")) == 9     # a merged folder (coco.json) merges again
 
 
 def test_merge_keeps_photograph_sources_and_checks_names():

@@ -357,18 +357,19 @@ def test_a_narrowed_search_outside_the_range_is_an_error(scenes, locator):
         locator.matcher.match(s.left, s.right, pts, 21, disparity_range_px=(dmax + 5, dmax + 20))
 
 
-def test_crossing_bodies_are_flagged_and_a_strike_point_on_the_crossing_does_not_fire(locator):
+def test_crossing_bodies_are_flagged_and_a_strike_point_on_the_crossing_is_blocked(locator):
     import cv2
     img = np.full((ROI[3], ROI[2]), 180, np.uint8)
-    long_body = np.zeros(img.shape, np.uint8)
-    cv2.line(long_body, (300, 300), (500, 300), 1, 14)       # its middle (400, 300) lies on the crossing
-    short_body = np.zeros(img.shape, np.uint8)
-    cv2.line(short_body, (400, 220), (400, 480), 1, 12)      # its middle (400, 350) is clear of it
+    across = np.zeros(img.shape, np.uint8)
+    cv2.line(across, (300, 300), (500, 300), 1, 14)         # its middle (400, 300) lies on the crossing
+    along = np.zeros(img.shape, np.uint8)
+    cv2.line(along, (400, 220), (400, 480), 1, 12)           # its middle (400, 350) is clear of it
     lone = np.zeros(img.shape, np.uint8)
     cv2.line(lone, (700, 600), (900, 640), 1, 14)
-    insts = [Instance.from_full_mask(m.astype(bool)) for m in (long_body, short_body, lone)]
+    insts = [Instance.from_full_mask(m.astype(bool)) for m in (across, along, lone)]
     det = locator.locate(img, img.copy(), instances=insts)
     a, b, c = det.targets
-    assert "overlapping" in a.flags and "occluded" in a.flags and not a.fire
+    assert "overlapping" in a.flags and a.flags.count("occluded") == 1
+    assert "occluded" in BLOCKING_FLAGS and "overlapping" not in BLOCKING_FLAGS
     assert "overlapping" in b.flags and "occluded" not in b.flags
     assert "overlapping" not in c.flags and "occluded" not in c.flags

@@ -252,6 +252,8 @@ class Locator:
             sp = strike_point(inst.mask, config=cfg.strike, touches_border=border)
             timings["strike"] += _ms(t)
             tgt.flags.extend(sp.flags)
+            if sh is not None:             # the mask shares pixels with another target's (crossing larvae
+                tgt.flags.append("overlapping")  # split by `nir`, or overlapping masks of any segmenter)
             if "fragmented" in sp.flags:  # the mask is cut: the visible piece's middle is not the larva's
                 tgt.flags.append("occluded")
             elif self._cut_end(inst.mask, sp):
@@ -260,8 +262,7 @@ class Locator:
                 tgt.flags.append("no_strike_point")
                 targets.append(tgt)
                 continue
-            if sh is not None:             # crossing larvae (segmentation/crossing.py): masks share pixels
-                tgt.flags.append("overlapping")
+            if sh is not None and "occluded" not in tgt.flags:
                 c, r = (int(round(v)) for v in sp.point_xy)
                 if sh[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2].any():
                     tgt.flags.append("occluded")  # the strike point lies where the other body may be on top

@@ -64,17 +64,32 @@ def split(
 
 @dataset_app.command("merge")
 def merge(
-    inputs: list[Path] = typer.Argument(..., help="COCO JSON files or `pestloc synth` folders (coco_left.json)."),
+    inputs: list[Path] = typer.Argument(..., help="COCO JSON files, or folders holding coco_left.json, train.json "
+                                                  "or coco.json (as `pestloc train` takes them)."),
     out: Path = typer.Option(..., "--out", help="COCO JSON to write (file names relative to its folder)."),
 ) -> None:
     """Join several COCO files into one, e.g. `default` and `hard` generator sets; scenes keep their own groups."""
-    paths = [p / "coco_left.json" if p.is_dir() else p for p in inputs]
-    for p in paths:
-        if not p.is_file():
-            raise InputError(f"{p}: no such COCO file")
-    names = [p.parent.name or "d" for p in paths]
-    names = [n if names.count(n) == 1 else f"{n}{k}" for k, n in enumerate(names)]
-    merged = merge_datasets([load_coco(p) for p in paths], names=names)
+    from .train import coco_path
+
+    paths = [coco_path(p, "COCO file") for p in inputs]
+    seen: dict[Path, Path] = {}
+    for p, given in zip(paths, inputs):
+        r = p.resolve()
+        if r in seen:
+            raise InputError(f"{given}: the same COCO file as {seen[r]} (each scene would be in two split groups)")
+        seen[r] = given
+    names: list[str] = []
+    for p in paths:                               # the folder's name, made unique
+        base = p.parent.name or "d"
+        name, k = base, 1
+        while name in names:
+            name, k = f"{base}_{k}", k + 1
+        names.append(name)
+    sets = [load_coco(p) for p in paths]
+    cats = sorted({ds.category_name for ds in sets})
+    if len(cats) > 1:
+        typer.echo(f"warning: categories {cats} joined as {sets[0].category_name!r}", err=True)
+    merged = merge_datasets(sets, names=names)
     write_coco(merged.to_coco(image_root=out.parent), out)
     typer.echo(f"wrote {out}: {len(merged)} images, {merged.n_instances} instances, {len(merged.sources)} sources "
                f"from {len(paths)} files")

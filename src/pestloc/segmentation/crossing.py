@@ -31,7 +31,8 @@ body.
 
 It returns None for anything else (a single body, a T where a larva's end
 touches another's side, a curl, a blob), so a caller can try it on every
-mask that fails its shape filters.
+candidate mask; `NirSegmenter` does, and keeps the split only when each body
+passes its shape filters.
 """
 
 from __future__ import annotations
@@ -68,6 +69,8 @@ class CrossingConfig:
             raise ValueError("need 0 < `max_bend_deg` < 90 and 0 <= `min_margin_deg` < 180")
         if not self.reach_px >= 0:
             raise ValueError(f"`reach_px` must be >= 0, got {self.reach_px}")
+        if not 0 < self.max_solidity <= 1:
+            raise ValueError(f"`max_solidity` must be in (0, 1], got {self.max_solidity}")
 
 
 _RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.float32)
@@ -117,12 +120,13 @@ def split_crossing(mask: NDArray[np.bool_], config: CrossingConfig = CrossingCon
     Parameters
     ----------
     mask : (H, W) bool
-        One region; a one-pixel margin of background around it is assumed
-        (pixels on the array's edge are treated as inside).
+        One region (it may touch the array's edges).
     config : CrossingConfig
     width_px : float, optional
-        Body width; by default twice the median inner distance along the
-        skeleton.
+        Body width that sets the spur length and the search for branch
+        points near the centre; by default twice the median inner distance
+        along the skeleton. Each arm's own width (a thin larva may cross a
+        thick one) is measured on the arm.
 
     Returns
     -------
@@ -156,32 +160,39 @@ def split_crossing(mask: NDArray[np.bool_], config: CrossingConfig = CrossingCon
     n_ends = cv2.countNonZero(((n_nb == 1) & skel).view(np.uint8))
     if n_ends < 4 or n_ends > 8:                      # cheap: most masks stop here
         return None
-    pts, g = _graph(skel)
-    if len(pts) < 8:
-        return None
-    deg = np.diff(g.indptr)
-    ends = np.flatnonzero(deg == 1)
-    if len(ends) < 4 or len(ends) > 8:
+    if int(cv2.countNonZero(s8)) < 8:
         return None
     pad = np.pad(mask, 1).astype(np.uint8)
     dist = cv2.distanceTransform(pad, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
     if width_px is None:
         width_px = 2.0 * float(np.median(dist[skel]))
-    w = max(float(width_px), 2.0)
-    dall, pred = dijkstra(g, indices=ends, return_predecessors=True)
-    if not np.isfinite(dall[:, ends]).all():
-        return None                                   # more than one piece
-    # drop spurs: an end whose branch to the nearest junction pixel is short
-    junction = deg >= 3
-    if not junction.any():
+    w = max(float(width_px), 2.0) if np.isfinite(width_px) else 2.0
+    # drop spurs one at a time, shortest first: an end whose branch to the nearest branch point is
+    # shorter than `min_arm_widths` widths (a bump of the outline near a tip makes a branch point
+    # there, and pruning the bump first keeps the arm it sits on)
+    for _ in range(8):
+        pts, g = _graph(skel)
+        deg = np.diff(g.indptr)
+        ends = np.flatnonzero(deg == 1)
+        junction = deg >= 3
+        if len(ends) < 4 or not junction.any():
+            return None
+        dall, pred = dijkstra(g, indices=ends, return_predecessors=True)
+        if not np.isfinite(dall[:, ends]).all():
+            return None                               # more than one piece
+        to_junction = np.where(junction[None, :], dall, np.inf)
+        k = int(np.argmin(to_junction.min(axis=1)))
+        if to_junction[k].min() >= cfg.min_arm_widths * w:
+            break
+        spur = _path(pred[k], int(ends[k]), int(np.argmin(to_junction[k])))
+        xy = pts[spur[:-1]].astype(int)
+        skel[xy[:, 1], xy[:, 0]] = False
+        skel = thin(skel)                             # the corner left where the spur joined
+    else:
         return None
-    keep = []
-    for k, e in enumerate(ends):
-        dj = dall[k][junction]
-        if dj.min() >= cfg.min_arm_widths * w:
-            keep.append(k)
-    if len(keep) not in (4, 6):
+    if len(ends) not in (4, 6):
         return None
+    keep = list(range(len(ends)))
     ends_k = ends[keep]
     dk = dall[keep]
     pk = pred[keep]

@@ -145,6 +145,8 @@ class NirConfig:
                     raise ValueError(f"`refine_fractions` must be increasing values in (0, 1), got {v}")
             elif isinstance(v, tuple) and not (0 < v[0] < v[1]):
                 raise ValueError(f"`{f.name}` must be (low, high) with 0 < low < high, got {v}")
+        if self.crossing is not None and not isinstance(self.crossing, CrossingConfig):
+            raise TypeError(f"`crossing` must be a CrossingConfig or None, got {type(self.crossing).__name__}")
         if self.shadow_trim is not None and not isinstance(self.shadow_trim, ShadowTrimConfig):
             raise TypeError(f"`shadow_trim` must be a ShadowTrimConfig or None, got {type(self.shadow_trim).__name__}")
         if not (self.split_step > 1 and self.split_steps >= 0 and 0 < self.touch_width_ratio <= 1):
