@@ -183,6 +183,43 @@ def test_a_mask_cut_by_a_short_box_grows_back_to_the_body_end():
     assert ious[False] < 0.95 and ious[True] > 0.99, ious      # measured 0.944 and 0.999
 
 
+class BandRunner(BarRunner):
+    """One detection: the dark rows of a horizontal body (rows holding a run longer than 60 px),
+    its box stopping `short` px before the body's right end, as does its mask."""
+
+    def __init__(self, short, M=56):
+        super().__init__(M)
+        self.short = short
+
+    def __call__(self, crop):
+        import cv2
+        self.calls += 1
+        dark = crop[0, 0] < 120
+        body = dark & (dark.sum(axis=1) > 60)[:, None]
+        x, y, w, h = cv2.boundingRect(body.astype(np.uint8))
+        box = np.array([[x, y, x + w - self.short, y + h]], np.float32)
+        return box, np.full(1, 0.9, np.float32), roi_sample(body, box[0], self.M)[None]
+
+
+def test_a_grown_end_does_not_run_into_a_neighbour_beside_it():
+    """A body whose cut end meets a second larva lying across it (a T): the growth continues the body
+    along its axis (`extend_corridor`) and stays out of the neighbour."""
+    img = bar_image(x0=100, x1=300, y0=200, y1=214, shape=(480, 640))
+    img[150:280, 302:316] = img.min()                   # the neighbour, across the body's end
+    band = np.zeros(img.shape[:2], bool)
+    band[198:217, :] = True                             # the body's rows (+- a pixel or two)
+    out = {}
+    for corridor in (False, True):
+        seg = MaskRcnnSegmenter(runner=BandRunner(12), scale=SCALE,
+                                config=MaskRcnnConfig(refine=False, extend_corridor=corridor))
+        found = seg.segment(img)
+        assert len(found) == 1
+        out[corridor] = found[0].full_mask(img.shape[:2])
+    assert (out[False] & ~band).sum() > 100             # grown into the neighbour's rows
+    assert (out[True] & ~band).sum() <= 10
+    assert np.flatnonzero(out[True].any(axis=0))[-1] >= 296  # and still grown back towards the end
+
+
 def test_registry_and_bad_model_files(tmp_path):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not a model")

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from ..errors import InputError
 from ..learn.crops import CropLayout, ProposalConfig, layout_crops, merge_crops, propose
 from ..types import Instance
+from ..strike import strike_point
 from .shadow import trim_cast_shadow
 from .base import ScaleHint
 
@@ -53,6 +54,8 @@ class MaskRcnnConfig:
     extend_cut_ends: bool = True         # a mask cut flat by its own box (the box was short) grows on
                                          # into the image past that box side
     extend_reach: float = 0.6            # ... by at most this many body widths
+    extend_corridor: bool = True         # ... only along the body's axis carried on past its end
+                                         # (not into a neighbour or a shadow beside it)
     merge_overlap: float = 0.5           # intersection / smaller area above this: one larva
     mosaic: bool = True                  # one network call per frame (False: one per crop)
     mosaic_gap_px: int = 32              # leaf-grey gap between crops packed into one network input
@@ -286,12 +289,42 @@ class MaskRcnnSegmenter:
         hits[0] = 0
         new = lab == int(np.argmax(hits))   # the main piece (measured: keeping stray pieces of the network's
                                             # mask too made one more target `fragmented`, 114 vs 115 located)
+        if cfg.extend_corridor:
+            new = self._corridor(big, new, reach)
         if int(new.sum()) <= int(big.sum()):
             return d
         # the growth stops at the strip's far edge or runs on into the larva's end shadow: cut it
         # back where the body's rim ends, with a round cap (the `nir` masks' shadow trim)
         new, _ = trim_cast_shadow(new, dark)
         return dict(d, mask=new, offset=(X0, Y0), extended=sides)
+
+    @staticmethod
+    def _corridor(big: NDArray[np.bool_], new: NDArray[np.bool_], reach: int) -> NDArray[np.bool_]:
+        """The growth kept where it continues the body: within its half width (+1.5 px) of the axis
+        carried straight on past each end of the network mask's body path, up to `reach` beyond it."""
+        sp = strike_point(big)
+        path = sp.path_xy
+        if path is None or len(path) < 3 or not np.isfinite(sp.body_width_px):
+            return big
+        r = 0.5 * float(sp.body_width_px)
+        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        yy, xx = np.mgrid[0:big.shape[0], 0:big.shape[1]]
+        ok = big.copy()
+        for e, s_in in ((0, min(2 * r, cum[-1])), (len(path) - 1, max(cum[-1] - 2 * r, 0.0))):
+            q = np.array([np.interp(s_in, cum, path[:, 0]), np.interp(s_in, cum, path[:, 1])])
+            u = path[e] - q
+            n = float(np.hypot(*u))
+            if n == 0:
+                continue
+            u /= n
+            along = (xx - path[e][0]) * u[0] + (yy - path[e][1]) * u[1]
+            across = np.abs((xx - path[e][0]) * u[1] - (yy - path[e][1]) * u[0])
+            ok |= (along >= -r) & (along <= reach + r) & (across <= r + 1.5)
+        grown = new & ok
+        n_lab, lab = cv2.connectedComponents(grown.view(np.uint8), connectivity=8)
+        hits = np.bincount(lab[big], minlength=n_lab)
+        hits[0] = 0
+        return lab == int(np.argmax(hits))
 
     def _merge(self, dets: list[dict]) -> list[dict]:
         """One detection per larva: uncut before cut, then by score; overlapping ones are absorbed."""
