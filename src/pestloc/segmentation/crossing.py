@@ -192,13 +192,9 @@ def split_crossing(mask: NDArray[np.bool_], config: CrossingConfig = CrossingCon
         return None
     if len(ends) not in (4, 6):
         return None
-    keep = list(range(len(ends)))
-    ends_k = ends[keep]
-    dk = dall[keep]
-    pk = pred[keep]
     # the meeting point: the skeleton pixel whose distances to all arm ends are most balanced
     # (minimises the largest), i.e. the centre of the skeleton graph over the arms' ends
-    centre = int(np.argmin(dk.max(axis=0)))
+    centre = int(np.argmin(dall.max(axis=0)))
     dc = dijkstra(g, indices=centre)
     if not np.isfinite(dc).all():
         return None
@@ -208,8 +204,8 @@ def split_crossing(mask: NDArray[np.bool_], config: CrossingConfig = CrossingCon
     r_fork = float(dc[near].max(initial=0.0))
     skel_dist = dist[pts[:, 1].astype(int), pts[:, 0].astype(int)]
     arms = []                                         # (end node, entry xy, direction into the junction, path)
-    for k, e in enumerate(ends_k):
-        path = _path(pk[k], int(e), centre)
+    for k, e in enumerate(ends):
+        path = _path(pred[k], int(e), centre)
         if len(path) < 3:
             return None
         path_d = dc[path]
@@ -221,8 +217,8 @@ def split_crossing(mask: NDArray[np.bool_], config: CrossingConfig = CrossingCon
         if len(outside) < 2:
             return None
         entry = outside[-1]
-        s_entry = float(dk[k][entry])
-        back = [p for p in outside if dk[k][p] >= s_entry - cfg.tangent_widths * w_arm]
+        s_entry = float(dall[k][entry])
+        back = [p for p in outside if dall[k][p] >= s_entry - cfg.tangent_widths * w_arm]
         direction = _unit(pts[entry] - pts[back[0]])
         if not np.any(direction):
             return None
