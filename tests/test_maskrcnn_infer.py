@@ -86,6 +86,35 @@ def test_pad_crop_pads_to_multiples():
     assert np.array_equal(p[:93, :70], img[7:100, 5:75])
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mosaic_keeps_crops_apart_and_smaller_than_shelf_packing(seed):
+    from pestloc.segmentation.maskrcnn import _pack
+    rng = np.random.default_rng(seed)
+    H, W = 2048, 3072
+    grey = rng.integers(0, 255, (H, W), dtype=np.uint8)
+    n, gap, q = 60, 32, 32
+    wh = rng.choice(np.arange(96, 321, 32), size=(n, 2))
+    xy = np.stack([rng.integers(0, W - 320, n), rng.integers(0, H - 320, n)], axis=1)
+    crops = np.concatenate([xy, xy + wh], axis=1)
+    places, canvas = _pack(grey, crops, q, gap, 1024)
+    assert canvas.shape[0] % q == 0 and canvas.shape[1] % q == 0
+    rects = [(px, py, px + int(w), py + int(h)) for (px, py), (w, h) in zip(places, wh)]
+    for (x0, y0, x1, y1), c in zip(rects, crops):
+        assert x0 >= gap and y0 >= gap and x1 + gap <= canvas.shape[1] and y1 + gap <= canvas.shape[0]
+        assert np.array_equal(canvas[y0:y1, x0:x1], grey[c[1]:c[3], c[0]:c[2]])
+    for i in range(n):                      # every pair at least `gap` apart along x or along y
+        for j in range(i + 1, n):
+            a, b = rects[i], rects[j]
+            assert b[0] - a[2] >= gap or a[0] - b[2] >= gap or b[1] - a[3] >= gap or a[1] - b[3] >= gap
+    # shelf packing (the previous layout) at width 1024: rows of crops, tallest first
+    x, y, row = gap, gap, 0
+    for w, h in sorted(wh.tolist(), key=lambda s: -s[1]):
+        if x + w + gap > 1024:
+            x, y, row = gap, y + row + gap, 0
+        x, row = x + w + gap, max(row, h)
+    shelf = 1024 * -(-(y + row + gap) // q) * q
+    assert canvas.size < 0.95 * shelf          # 0.79-0.83 on the crops of `pestloc bench`'s frames
+
 def roi_sample(mask, box, M):
     """What torchvision's mask targets hold: `mask` sampled at the M x M cell centres of `box`
     in pixel-index coordinates (roi_align, aligned=False, one sample per cell)."""

@@ -378,30 +378,78 @@ class MaskRcnnSegmenter:
 
 
 def _pack(grey: NDArray[np.uint8], crops: NDArray, multiple: int, gap: int, width: int):
-    """Shelf-pack crops (tallest first) into a canvas filled with the bright-leaf grey level.
+    """Pack crops into a canvas filled with the bright-leaf grey level, `gap` pixels between them.
 
-    Returns the top-left canvas position of each crop and the canvas, whose
-    sides are multiples of `multiple`.
+    Bottom-left skyline packing (tallest first), tried at a few canvas
+    widths from `width` up; the canvas with the least area wins, since the
+    network's cost grows with its input's area. Returns the top-left canvas
+    position of each crop and the canvas, whose sides are multiples of
+    `multiple`.
     """
     sizes = [(int(c[2] - c[0]), int(c[3] - c[1])) for c in crops]
-    width = max(width, max(w for w, _ in sizes) + 2 * gap)
-    order = sorted(range(len(crops)), key=lambda i: -sizes[i][1])
-    places: list[tuple[int, int]] = [(0, 0)] * len(crops)
-    x, y, row_h = gap, gap, 0
-    for i in order:
-        w, h = sizes[i]
-        if x + w + gap > width:
-            x, y, row_h = gap, y + row_h + gap, 0
-        places[i] = (x, y)
-        x, row_h = x + w + gap, max(row_h, h)
-    Hc = -(-(y + row_h + gap) // multiple) * multiple
-    Wc = -(-width // multiple) * multiple
+    w_min = max(w for w, _ in sizes) + 2 * gap
+    widths = sorted({-(-max(k * width // 4, w_min) // multiple) * multiple for k in (3, 4, 5, 6, 8)})
+    best = None
+    for Wc in widths:
+        places, Hc = _skyline(sizes, Wc, gap)
+        Hc = -(-Hc // multiple) * multiple
+        if best is None or Hc * Wc < best[0]:
+            best = (Hc * Wc, Wc, Hc, places)
+    _, Wc, Hc, places = best
     leaf = int(np.percentile(grey[::8, ::8], 90))
     canvas = np.full((Hc, Wc), leaf, np.uint8)
     for c, (px, py) in zip(crops, places):
         x0, y0, x1, y1 = (int(v) for v in c)
         canvas[py:py + y1 - y0, px:px + x1 - x0] = grey[y0:y1, x0:x1]
     return places, canvas
+
+
+def _skyline(sizes: list[tuple[int, int]], width: int, gap: int) -> tuple[list[tuple[int, int]], int]:
+    """Bottom-left skyline placement of ``(w, h)`` boxes in a strip `width` wide.
+
+    Each box takes ``w + gap`` by ``h + gap`` (its gap to the right and
+    below), and the strip starts `gap` in from the left and top, so boxes
+    keep `gap` from each other and from every side. Returns the top-left of
+    each box and the strip's height.
+
+    >>> _skyline([(10, 10), (10, 5), (10, 5)], 32, 2)
+    ([(2, 2), (14, 2), (14, 9)], 16)
+    """
+    sky = [[gap, width, gap]]                       # segments [x0, x1) at height y, left to right
+    places: list[tuple[int, int]] = [(0, 0)] * len(sizes)
+    for i in sorted(range(len(sizes)), key=lambda k: (-sizes[k][1], -sizes[k][0])):
+        ww, hh = sizes[i][0] + gap, sizes[i][1] + gap
+        pick = None
+        for j in range(len(sky)):
+            x = sky[j][0]
+            if x + ww > width:
+                break
+            y, k = sky[j][2], j
+            while sky[k][1] < x + ww:
+                k += 1
+                y = max(y, sky[k][2])
+            if pick is None or y < pick[1]:
+                pick = (x, y)
+        x, y = pick
+        places[i] = (x, y)
+        new = []
+        for s in sky:                                # cut [x, x + ww) out, then put the box's top in
+            if s[1] <= x or s[0] >= x + ww:
+                new.append(s)
+                continue
+            if s[0] < x:
+                new.append([s[0], x, s[2]])
+            if s[1] > x + ww:
+                new.append([x + ww, s[1], s[2]])
+        new.append([x, x + ww, y + hh])
+        new.sort()
+        sky = [new[0]]
+        for s in new[1:]:                            # join level neighbours
+            if s[2] == sky[-1][2] and s[0] == sky[-1][1]:
+                sky[-1][1] = s[1]
+            else:
+                sky.append(s)
+    return places, max(s[2] for s in sky)
 
 
 def _overlap(a: dict, b: dict) -> float:
