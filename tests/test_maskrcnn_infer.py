@@ -70,8 +70,8 @@ def test_merged_crops_hold_every_crop_and_cost_less():
 
 def test_merged_crops_give_the_same_instance():
     img = bar_image(x0=100, x1=640, y0=200, y1=214, shape=(480, 1000))
-    on = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False, merge_crops=True))
-    off = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
+    on = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False, min_texture=0.0, merge_crops=True))
+    off = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False, min_texture=0.0))
     a, b = on.segment(img), off.segment(img)
     assert len(a) == len(b) == 1
     assert on.last_stats["crops"] < off.last_stats["crops"]
@@ -146,7 +146,7 @@ class BarRunner:
 @pytest.mark.parametrize("refine", [False, True])
 def test_segmenter_pastes_masks_at_the_right_place(refine):
     img = bar_image()
-    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=refine))
+    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=refine, min_texture=0.0))
     out = seg.segment(img)
     assert len(out) == 1
     full, truth = out[0].full_mask(img.shape[:2]), img < 120
@@ -155,10 +155,35 @@ def test_segmenter_pastes_masks_at_the_right_place(refine):
     assert seg.last_stats["crops"] == 1 and seg.runner.calls == 1
 
 
+def test_a_smooth_dark_bar_is_dropped_and_a_banded_body_kept():
+    """The texture floor: a vein is dark but flat, a larva's segments band it (`body_texture`)."""
+    import cv2
+    from pestloc.segmentation.maskrcnn import body_texture
+    rng = np.random.default_rng(0)
+    smooth = bar_image(y0=196, y1=214).astype(np.float32)
+    banded = smooth.copy()
+    banded[196:214, 300:460] += 25 * np.sign(np.sin(2 * np.pi * np.arange(160) / 9.0))[None, :]  # segments
+    imgs = {}
+    for k, v in (("smooth", smooth), ("banded", banded)):     # soft edges (optics) and sensor noise
+        v = cv2.GaussianBlur(v, (0, 0), 1.5) + rng.normal(0, 1.5, v.shape).astype(np.float32)
+        imgs[k] = np.clip(v, 0, 255).astype(np.uint8)
+    det = {"mask": np.ones((18, 160), bool), "offset": (300, 196)}
+    tex = {k: body_texture(im, det) for k, im in imgs.items()}
+    floor = MaskRcnnConfig().min_texture                      # real dark veins 0.028-0.033, larvae >= 0.041
+    assert tex["smooth"] < floor - 0.002 and tex["banded"] > floor + 0.02, tex
+    for k, im in imgs.items():
+        seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
+        out = seg.segment(im)
+        assert len(out) == (k == "banded"), k
+        assert seg.last_stats["smooth_dropped"] == (k == "smooth")
+        off = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False, min_texture=0.0))
+        assert len(off.segment(im)) == 1
+
+
 @pytest.mark.parametrize("length", [450, 540, 600, 800])
 def test_a_long_body_cut_by_several_crops_is_one_instance(length):
     img = bar_image(x0=100, x1=100 + length, y0=200, y1=214, shape=(480, 1000))
-    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
+    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False, min_texture=0.0))
     out = seg.segment(img)
     assert seg.last_stats["crops"] >= 2 and seg.runner.calls == 1   # one mosaic, one network call
     assert len(out) == 1
@@ -170,7 +195,7 @@ def test_a_thin_diagonal_body_pastes_back_onto_itself():
     import cv2
     img = np.full((400, 400), 170, np.uint8)
     cv2.line(img, (300, 60), (90, 280), 70, 6)
-    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False))
+    seg = MaskRcnnSegmenter(runner=BarRunner(), scale=SCALE, config=MaskRcnnConfig(refine=False, min_texture=0.0))
     out = seg.segment(img)
     assert len(out) == 1
     full, truth = out[0].full_mask(img.shape[:2]), img < 120
@@ -202,7 +227,7 @@ def test_a_mask_cut_by_a_short_box_grows_back_to_the_body_end():
     ious = {}
     for extend in (False, True):
         seg = MaskRcnnSegmenter(runner=ShortBoxRunner(10), scale=SCALE,
-                                config=MaskRcnnConfig(refine=False, extend_cut_ends=extend))
+                                config=MaskRcnnConfig(refine=False, min_texture=0.0, extend_cut_ends=extend))
         out = seg.segment(img)
         assert len(out) == 1
         full = out[0].full_mask(img.shape[:2])
@@ -240,7 +265,7 @@ def test_a_grown_end_does_not_run_into_a_neighbour_beside_it():
     out = {}
     for corridor in (False, True):
         seg = MaskRcnnSegmenter(runner=BandRunner(12), scale=SCALE,
-                                config=MaskRcnnConfig(refine=False, extend_corridor=corridor))
+                                config=MaskRcnnConfig(refine=False, min_texture=0.0, extend_corridor=corridor))
         found = seg.segment(img)
         assert len(found) == 1
         out[corridor] = found[0].full_mask(img.shape[:2])

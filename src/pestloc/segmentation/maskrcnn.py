@@ -64,6 +64,8 @@ class MaskRcnnConfig:
                                          # (with `mosaic` only):
                                          # 18 % faster, F1 -0.01 to -0.02 held out (docs/maskrcnn.md)
     min_area_px: int = 40
+    min_texture: float = 0.037           # `body_texture` floor: smooth dark veins out (0: off); tuning
+                                         # seeds 0-199: 10 -> 4 vein FPs for 1 of 473 larvae (docs/maskrcnn.md)
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     layout: CropLayout = field(default_factory=CropLayout)
 
@@ -72,6 +74,8 @@ class MaskRcnnConfig:
             v = getattr(self, name)
             if v is not None and not 0 < v < 1:
                 raise ValueError(f"`{name}` must be in (0, 1), got {v}")
+        if not (np.isfinite(self.min_texture) and 0 <= self.min_texture < 1):
+            raise ValueError(f"`min_texture` must be in [0, 1), got {self.min_texture}")
         if not (np.isfinite(self.extend_reach) and 0 < self.extend_reach <= 3):
             raise ValueError(f"`extend_reach` must be in (0, 3] body widths, got {self.extend_reach}")
 
@@ -172,18 +176,22 @@ class MaskRcnnSegmenter:
             merged = [self._extend(grey, d) for d in merged]
         if cfg.refine:
             merged = [self._refine(grey, d) for d in merged]
-        self.last_stats = {"proposals": int(len(boxes)), "crops": int(len(crops)),
-                           "crop_px": int(sum((c[2] - c[0]) * (c[3] - c[1]) for c in crops)),
-                           "detections": len(merged)}
         out = []
+        smooth = 0
         for d in merged:
             m = d["mask"]
             if m.sum() < cfg.min_area_px:
+                continue
+            if cfg.min_texture > 0 and body_texture(grey, d) < cfg.min_texture:   # nan (no core): kept
+                smooth += 1
                 continue
             ys, xs = np.nonzero(m)
             y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
             ox, oy = d["offset"]
             out.append(Instance(m[y0:y1, x0:x1].copy(), (int(ox + x0), int(oy + y0)), float(d["score"])))
+        self.last_stats = {"proposals": int(len(boxes)), "crops": int(len(crops)),
+                           "crop_px": int(sum((c[2] - c[0]) * (c[3] - c[1]) for c in crops)),
+                           "detections": len(out), "smooth_dropped": smooth}
         return out
 
     # ----------------------------------------------------------- helpers
@@ -489,6 +497,27 @@ def _union_into(a: dict, b: dict) -> None:
     m[ay - y0:ay - y0 + ah, ax - x0:ax - x0 + aw] |= a["mask"]
     m[by - y0:by - y0 + bh, bx - x0:bx - x0 + bw] |= b["mask"]
     a.update(mask=m, offset=(x0, y0), score=max(a["score"], b["score"]))
+
+
+def body_texture(grey: NDArray[np.uint8], d: dict) -> float:
+    """Banded texture of a detection: fine-scale grey spread inside its body over the leaf level.
+
+    The standard deviation of the smoothed image (sigma 1 px) minus its
+    sigma-3 blur, over the mask's core (more than 2 px in from its edge),
+    divided by the leaf level around it (`_darkness_window`'s ring). A
+    larva's segments and the bright rims of its folds keep it up; a dark
+    vein or a smooth shadow is flat (the `nir` segmenter's texture cue).
+    Returns nan where the mask has no core or no leaf around it.
+    """
+    win = _darkness_window(grey, d, 16, 7, min_body_px=1)
+    if win is None:
+        return float("nan")
+    (X0, Y0), big, dark, _ = win
+    core = cv2.distanceTransform(np.pad(big, 1).view(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1] > 2.0
+    if int(np.count_nonzero(core)) <= 10:
+        return float("nan")
+    s = 1.0 - dark                        # the smoothed image over the leaf level
+    return float(np.std(s[core] - cv2.GaussianBlur(s, (0, 0), 3.0)[core]))
 
 
 def _darkness_window(grey: NDArray[np.uint8], d: dict, pad: int, ring_px: int, *, min_body_px: int):
