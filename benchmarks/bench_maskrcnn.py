@@ -104,15 +104,21 @@ def main() -> None:
               for s in range(1000, 1000 + args.scenes)]
     print(f"\nmask refinement and crop merging, {len(scenes)} default scenes (seeds 1000-{999 + len(scenes)}), "
           "ROI 1536x1024")
-    print(f"{'masks':<22} {'F1':>6} {'AP':>6} {'AP50':>6} {'AP75':>6} {'mIoU':>6}")
+    print("AP over the targets (the operating point's detections) | over every scored detection (COCO's protocol)")
+    print(f"{'masks':<22} {'F1':>6} {'AP':>6} {'AP50':>6} {'AP75':>6} | {'AP':>6} {'AP50':>6} {'AP75':>6} {'mIoU':>6}")
     for name, change in (("network (56x56)", {}), ("refined on the image", {"refine": True}),
                          ("crops merged", {"merge_crops": True})):
         seg = MaskRcnnSegmenter(args.model, scale=scale, threads=args.threads,
-                                config=replace(onnx_seg.config, **change))
-        r = _evaluate(scenes, [_result(seg.segment(s["left"]), s["inst"].shape) for s in scenes], ap=True)
-        a = {k: v or 0.0 for k, v in r["seg"].items()}
-        print(f"{name:<22} {r['det']['f1'] or 0:>6.3f} {a['ap']:>6.3f} "
-              f"{a['ap50']:>6.3f} {a['ap75']:>6.3f} {r['miou']:>6.3f}")
+                                config=replace(onnx_seg.config, **change), keep_ranked=True)
+        res, ranked = [], []
+        for s in scenes:
+            res.append(_result(seg.segment(s["left"]), s["inst"].shape))
+            ranked.append(_result(seg.last_ranked, s["inst"].shape)["targets"])
+        r = _evaluate(scenes, res, ap=True, ranked=ranked)
+        a = {k: r["seg"].get(k) or 0.0 for k in ("ap", "ap50", "ap75")}
+        b = {k: r["seg_ranked"].get(k) or 0.0 for k in ("ap", "ap50", "ap75")}
+        print(f"{name:<22} {r['det']['f1'] or 0:>6.3f} {a['ap']:>6.3f} {a['ap50']:>6.3f} {a['ap75']:>6.3f} | "
+              f"{b['ap']:>6.3f} {b['ap50']:>6.3f} {b['ap75']:>6.3f} {r['miou']:>6.3f}")
     if torch_seg is not None:
         from pestloc.learn.export import mask_iou_pairs
         ious, nt, no = [], 0, 0

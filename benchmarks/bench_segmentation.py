@@ -9,7 +9,9 @@ Scenes are ROI renders at full pixel scale (``--roi``, default the central
 ``--stereo``). Prints, per segmenter and difficulty: F1 / precision /
 recall (mask IoU >= 0.5, `pestloc.evaluation.evaluate`), mean mask IoU of
 matched unflagged larvae, overlapping larvae found, FPs per distractor kind,
-FPs on ``--empty`` empty frames, and the segmenter's time on one full
+FPs on ``--empty`` empty frames (with ``--ap``, COCO mask AP over the
+targets and, for ``maskrcnn``, also over every scored detection down to the
+network's floor of 0.3, COCO's own protocol), and the segmenter's time on one full
 3072x2048 frame (median of 7, segmenters taking turns, ``--threads`` OpenCV threads).
 ``--stereo`` also runs the full `pestloc.pipeline.Locator` (hole check on
 and off) on the default scenes, and prints the 3D error on the unflagged
@@ -60,13 +62,17 @@ def _result(instances, shape_hw) -> dict:
                          "score": float(t.score)} for i, t in enumerate(instances)]}
 
 
-def _evaluate(scenes, results, *, ap=False) -> dict:
+def _evaluate(scenes, results, *, ap=False, ranked=None) -> dict:
     from pestloc.evaluation import EvaluationConfig, SceneTruth, evaluate
     truths = [SceneTruth(f"s{i}", s["gt"], s["inst"]) for i, s in enumerate(scenes)]
     rep = evaluate(truths, results, config=EvaluationConfig(compute_ap=ap))
+    if ap and ranked is not None:        # COCO's protocol: AP over every scored detection
+        seg = evaluate(truths, results, config=EvaluationConfig(compute_ap=True), ranked=ranked)["segmentation"]
+        rep["segmentation_ranked"] = seg
     ious = [t["iou"] for t in rep["per_target"] if t["match"] == "tp" and not t["flags"]]
     ovl = [t for t in rep["per_target"] if t["gt_id"] is not None and "overlapping" in t["flags"]]
     return dict(det=rep["detection"], fp_kinds=rep["fp_on_distractors"], seg=rep.get("segmentation") or {},
+                seg_ranked=rep.get("segmentation_ranked"),
                 miou=float(np.mean(ious)) if ious else float("nan"),
                 ovl=(sum(t["match"] == "tp" for t in ovl), len(ovl)))
 
@@ -166,12 +172,23 @@ def main() -> None:
     rows = [(n, s, d) for n, s in segs.items() for d in ("default", "hard")] + [("hsv", HsvSegmenter(), "colour")]
     for name, seg, dname in rows:
         scenes = colour if dname == "colour" else sets[dname]
-        res = [_result(seg.segment(s["left"]), s["inst"].shape) for s in scenes]
-        r = _evaluate(scenes, res, ap=args.ap)
+        res, ranked = [], []
+        if hasattr(seg, "keep_ranked"):
+            seg.keep_ranked = args.ap
+        for s in scenes:
+            res.append(_result(seg.segment(s["left"]), s["inst"].shape))
+            if getattr(seg, "keep_ranked", False):
+                ranked.append(_result(seg.last_ranked, s["inst"].shape)["targets"])
+        if hasattr(seg, "keep_ranked"):
+            seg.keep_ranked = False
+        r = _evaluate(scenes, res, ap=args.ap, ranked=ranked or None)
         det = r["det"]
         kinds = ", ".join(f"{k} {v}" for k, v in r["fp_kinds"].items())
-        aps = (" AP {ap:.3f} AP50 {ap50:.3f} AP75 {ap75:.3f}".format(**{k: v or 0.0 for k, v in r["seg"].items()})
-               if args.ap and r["seg"] else "")
+        fmt = lambda d: "AP {ap:.3f} AP50 {ap50:.3f} AP75 {ap75:.3f}".format(  # noqa: E731
+            **{k: d.get(k) or 0.0 for k in ("ap", "ap50", "ap75")})
+        aps = f" {fmt(r['seg'])}" if args.ap and r["seg"] else ""
+        if r["seg_ranked"]:
+            aps += f" | all scored detections (COCO): {fmt(r['seg_ranked'])}"
         print(f"{name:<9} {dname:<8} {len(scenes):>3} {det['f1'] or 0:>6.3f} {det['precision'] or 0:>6.3f} "
               f"{det['recall'] or 0:>6.3f} {r['miou']:>5.2f} {r['ovl'][0]:>3}/{r['ovl'][1]:<2}  "
               f"fp {det['fp']}: {kinds}{aps}")

@@ -85,7 +85,7 @@ def test_perfect_result_scores_one():
     assert rep["errors_mm"]["z"]["mape_pct"] == 0.0
     assert rep["strike"] == {"spot_diameter_mm": 2.8, "hit_rate": 1.0, "hits": 3, "fired": 3, "fired_hits": 3,
                              "fired_fp": 0}
-    assert rep["segmentation"] == {"ap": 1.0, "ap50": 1.0, "ap75": 1.0}
+    assert rep["segmentation"] == {"ap": 1.0, "ap50": 1.0, "ap75": 1.0, "ranking": "targets"}
     assert [t["iou"] for t in rep["per_target"]] == [1.0, 1.0, 1.0]
     assert rep["fp_per_empty_frame"] is None
     assert rep["format"] == "pestloc.evaluation/1" and rep["scenes"] == 1
@@ -121,6 +121,23 @@ def test_one_false_positive_lowers_precision_and_ap():
     assert len(fps) == 1 and fps[0]["target_id"] == 9 and fps[0]["gt_id"] is None
     # subsets do not count FPs: they cannot be attributed to a flag or depth
     assert rep["unflagged"]["detection"]["fp"] is None and rep["unflagged"]["detection"]["precision"] is None
+
+
+def test_ap_over_the_ranked_detections_sees_the_larvae_below_the_operating_threshold():
+    """COCO's AP ranks every scored detection; the targets stop at the operating threshold."""
+    res = _perfect(ids=(1, 3))                      # larva 2 missed at the operating point
+    low = _target(7, _box_mask(*BOXES[2]), None, score=0.4)
+    ranked = [[dict(t) for t in res["targets"]] + [low]]
+    by_targets = evaluate([_scene()], [res])
+    by_ranked = evaluate([_scene()], [res], ranked=ranked)
+    assert by_targets["segmentation"]["ranking"] == "targets"
+    assert by_ranked["segmentation"]["ranking"] == "ranked"
+    assert by_targets["segmentation"]["ap50"] == pytest.approx(2 / 3, abs=0.01)   # recall stops at 2/3
+    assert by_ranked["segmentation"]["ap50"] == pytest.approx(1.0)
+    # detection counts still come from the targets
+    assert by_ranked["detection"] == by_targets["detection"] and by_ranked["detection"]["fn"] == 1
+    with pytest.raises(ValueError, match="one list per scene"):
+        evaluate([_scene()], [res], ranked=[])
 
 
 def test_swapped_xyz_are_scored_by_mask_iou_not_target_order():

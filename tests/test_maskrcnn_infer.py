@@ -180,6 +180,24 @@ def test_a_smooth_dark_bar_is_dropped_and_a_banded_body_kept():
         assert len(off.segment(im)) == 1
 
 
+def test_ranked_detections_keep_low_scores_and_leave_the_output_unchanged():
+    class TwoScores(BarRunner):
+        def __call__(self, crop):
+            boxes, scores, masks = super().__call__(crop)
+            wide = (boxes[:, 2] - boxes[:, 0]) > 120
+            return boxes, np.where(wide, 0.95, 0.5).astype(np.float32), masks
+    img = bar_image()
+    img[300:314, 300:380] = 70                            # a second, shorter bar: the low score
+    cfg = MaskRcnnConfig(refine=False, min_texture=0.0, score_threshold=0.9)
+    plain = MaskRcnnSegmenter(runner=TwoScores(), scale=SCALE, config=cfg)
+    ranked = MaskRcnnSegmenter(runner=TwoScores(), scale=SCALE, config=cfg, keep_ranked=True)
+    a, b = plain.segment(img), ranked.segment(img)
+    assert [(i.offset_xy, i.score) for i in a] == [(i.offset_xy, i.score) for i in b]
+    assert [np.array_equal(i.mask, j.mask) for i, j in zip(a, b)] == [True] * len(a)
+    assert plain.last_ranked == [] and len(a) >= 1
+    assert len(ranked.last_ranked) > len(b) and min(i.score for i in ranked.last_ranked) < 0.9
+
+
 @pytest.mark.parametrize("length", [450, 540, 600, 800])
 def test_a_long_body_cut_by_several_crops_is_one_instance(length):
     img = bar_image(x0=100, x1=100 + length, y0=200, y1=214, shape=(480, 1000))

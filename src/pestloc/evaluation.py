@@ -449,7 +449,8 @@ def _fp_distractor_kinds(mask: NDArray[np.bool_] | None, box: NDArray | None, di
 
 # ------------------------------------------------------------------ main
 def evaluate(scenes: list[SceneTruth], results: list[dict | None], *,
-             config: EvaluationConfig = EvaluationConfig()) -> dict[str, Any]:
+             config: EvaluationConfig = EvaluationConfig(),
+             ranked: list[list[dict]] | None = None) -> dict[str, Any]:
     """Score located results against ground truth: the evaluation report.
 
     Parameters
@@ -460,6 +461,14 @@ def evaluate(scenes: list[SceneTruth], results: list[dict | None], *,
         RESULT.json dicts in the same order; None = no result for that
         scene (all its larvae count as missed).
     config : EvaluationConfig
+    ranked : list of list of dict, optional
+        Per scene, every scored detection of the segmenter (``mask_rle`` and
+        ``score``, as targets carry them), not only those above its operating
+        threshold: COCO's AP ranks detections by score down to a low floor,
+        so AP is computed over these when given (``segmentation.ranking``:
+        ``"ranked"``), else over the result's targets (``"targets"``, which
+        cuts the precision-recall curve at the operating point). Detection
+        counts, P/R/F1 and 3D errors always come from `results`.
 
     Returns
     -------
@@ -469,6 +478,8 @@ def evaluate(scenes: list[SceneTruth], results: list[dict | None], *,
     """
     if len(scenes) != len(results):
         raise ValueError(f"`results` must have one entry per scene: {len(results)} for {len(scenes)} scenes")
+    if ranked is not None and len(ranked) != len(scenes):
+        raise ValueError(f"`ranked` must have one list per scene: {len(ranked)} for {len(scenes)} scenes")
     cfg = config
     recs: list[dict] = []
     per_target: list[dict] = []
@@ -533,6 +544,13 @@ def evaluate(scenes: list[SceneTruth], results: list[dict | None], *,
                 "gt_xyz_mm": None, "xyz_mm": xyz.tolist() if xyz is not None else None,
                 "gt_left_px": None, "left_px": _list_or_none(tgt.get("left_px"), 2),
                 "bbox_px": tgt.get("bbox_px"), "radius_mm": None})
+        if ranked is not None:
+            for i, det in enumerate(ranked[k - 1]):
+                score = det.get("score")
+                dts.append({"image_id": k, "category_id": 1,
+                            "segmentation": target_rle(det, inst.shape, f"{scene.name} ranked detection {i + 1}"),
+                            "score": float(score) if _is_num(score) else 1.0})
+            continue
         for i, tgt in enumerate(targets):
             if masks[i] is None:
                 all_masks = False
@@ -547,6 +565,8 @@ def evaluate(scenes: list[SceneTruth], results: list[dict | None], *,
     report["fp_per_empty_frame"] = _ratio(fp_empty, n_empty)
     report["empty_frames"] = n_empty
     report["segmentation"] = _segmentation_ap(scenes, dts) if (cfg.compute_ap and all_masks) else None
+    if report["segmentation"] is not None:
+        report["segmentation"]["ranking"] = "ranked" if ranked is not None else "targets"
     report["fp_on_distractors"] = dict(sorted(fp_kinds.items()))
     report.update(_subset_blocks(recs, cfg))
     report["per_target"] = per_target

@@ -82,7 +82,8 @@ def summary_tables(report: dict) -> list[tuple[str, list[str], list[list[str]]]]
              f"{_f(_get(un, 'errors_over_body_width', 'y', 'max'))}"]]
     for band, v in (report.get("z_bias_by_radius_mm") or {}).items():
         rows.append([f"Z bias, radius {band} mm", _f(v), _f(_get(un, "z_bias_by_radius_mm", band))])
-    rows.append(["mask AP / AP50 / AP75", " / ".join(_f(seg.get(k)) for k in ("ap", "ap50", "ap75"))
+    ranking = {"ranked": " (all scored detections)", "targets": " (targets only)"}.get(seg.get("ranking"), "")
+    rows.append(["mask AP / AP50 / AP75" + ranking, " / ".join(_f(seg.get(k)) for k in ("ap", "ap50", "ap75"))
                  if report.get("segmentation") else "–", ""])
     rows.append([f"FP per empty frame ({_f(report.get('empty_frames'))} frames)",
                  _f(report.get("fp_per_empty_frame")), ""])

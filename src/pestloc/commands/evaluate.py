@@ -171,12 +171,15 @@ class _LocatorCache:
 
 def locate_scenes(root: Path, scene_dirs: list[Path], names: list[str], *, segmenter: str,
                   calib_per_scene: bool, truths: list[SceneTruth] | None = None,
-                  progress=None) -> tuple[dict[int, dict], list[str]]:
+                  progress=None, ranked: dict[int, list[dict]] | None = None) -> tuple[dict[int, dict], list[str]]:
     """Run the locator on every scene; returns results by scene index and warnings.
 
     With ``segmenter="truth"`` the ground-truth instances (from `truths`)
     are handed to the locator, so only the strike and matching stages are
-    measured.
+    measured. A segmenter that can keep its scored detections below the
+    operating threshold (``keep_ranked``: `maskrcnn`) puts them into
+    `ranked` (scene index -> detections with ``mask_rle`` and ``score``),
+    for COCO's AP.
     """
     cache = _LocatorCache(segmenter)
     warnings: list[str] = []
@@ -199,8 +202,15 @@ def locate_scenes(root: Path, scene_dirs: list[Path], names: list[str], *, segme
             if segmenter == "truth" and truths is not None:
                 from ..segmentation.base import instances_from_labels
                 kwargs["instances"] = instances_from_labels(truths[i].left_instances)
+            seg = getattr(loc, "segmenter", None)
+            if ranked is not None and hasattr(seg, "keep_ranked"):
+                seg.keep_ranked = True
             results[i] = loc.locate_dict(left, right, left_image=f"{name}/left.png",
                                          right_image=f"{name}/right.png", **kwargs)
+            if ranked is not None and getattr(seg, "keep_ranked", False):
+                from ..results import instance_to_rle
+                hw = left.shape[:2]
+                ranked[i] = [{"mask_rle": instance_to_rle(d, hw), "score": float(d.score)} for d in seg.last_ranked]
         except _LocatorBuildError:
             raise
         except PestLocError as e:
@@ -236,19 +246,22 @@ def run_evaluate(scenes_dir: Path, *, out: Path, results_dir: Path | None = None
         for d in scene_dirs:
             truths.append(load_scene(scenes_dir, d))
             advance()
+    ranked: dict[int, list[dict]] = {}
     if results_dir is not None:
         results, warnings = load_results(results_dir, names)
     else:
         with progress_bar(f"locating ({segmenter})", len(scene_dirs)) as advance:
             results, warnings = locate_scenes(scenes_dir, scene_dirs, names, segmenter=segmenter,
                                               calib_per_scene=calib_per_scene, truths=truths,
-                                              progress=advance)
+                                              progress=advance, ranked=ranked)
     missing = [n for i, n in enumerate(names) if i not in results]
     if results_dir is not None and missing:
         warnings.append(f"{len(missing)} scene(s) have no result (first: {missing[0]}); "
                         "their larvae count as missed")
     try:
-        rep = evaluate(truths, [results.get(i) for i in range(len(names))], config=config)
+        # AP over every scored detection when the segmenter kept them (COCO's protocol), else over the targets
+        rank = [ranked.get(i, []) for i in range(len(names))] if ranked else None
+        rep = evaluate(truths, [results.get(i) for i in range(len(names))], config=config, ranked=rank)
     except ValueError as e:
         raise InputError(str(e)) from None
     rep["source"] = {"scenes_dir": str(scenes_dir), "results_dir": str(results_dir) if results_dir else None,

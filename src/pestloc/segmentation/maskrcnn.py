@@ -129,11 +129,13 @@ class MaskRcnnSegmenter:
         in training and tests: `pestloc.learn.model.TorchRunner`).
     threads : int, optional
         ONNX Runtime intra-op threads (default: its own choice).
+    keep_ranked : bool
+        Also keep every scored detection in `last_ranked` (for COCO AP; see `segment`).
     """
 
     def __init__(self, model: str | Path | None = None, *, config: MaskRcnnConfig | None = None,
                  scale: ScaleHint | None = None, runner: CropRunner | None = None,
-                 in_channels: int | None = None, threads: int | None = None) -> None:
+                 in_channels: int | None = None, threads: int | None = None, keep_ranked: bool = False) -> None:
         from dataclasses import replace
 
         if runner is None:
@@ -151,10 +153,18 @@ class MaskRcnnSegmenter:
         self.runner = runner
         self.in_channels = int(in_channels or 1)
         self.last_stats: dict = {}
+        self.keep_ranked = bool(keep_ranked)
+        self.last_ranked: list[Instance] = []
 
     # ------------------------------------------------------------ public
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
-        """Larva instances of one ``(H, W)`` grey or BGR uint8 image, as mask crops."""
+        """Larva instances of one ``(H, W)`` grey or BGR uint8 image, as mask crops.
+
+        With ``keep_ranked``, `last_ranked` also gets the instances of every
+        detection the network returned (down to the exported model's own
+        floor, 0.3), put through the same merging and mask steps on their own:
+        the ranked list that COCO's AP is computed over.
+        """
         from .nir import check_image
 
         grey = check_image(image)
@@ -165,12 +175,24 @@ class MaskRcnnSegmenter:
         if cfg.merge_crops and cfg.mosaic:
             crops = merge_crops(crops, (W, H), gap_px=cfg.mosaic_gap_px, multiple_px=cfg.layout.multiple_px,
                                 max_side_px=cfg.mosaic_width_px - 2 * cfg.mosaic_gap_px)
+        floor = 0.0 if self.keep_ranked else cfg.score_threshold
         if not len(crops):
             dets = []
         elif cfg.mosaic:
-            dets = self._run_mosaic(grey, crops)
+            dets = self._run_mosaic(grey, crops, floor)
         else:
-            dets = [d for c in crops for d in self._run_mosaic(grey, c[None])]
+            dets = [d for c in crops for d in self._run_mosaic(grey, c[None], floor)]
+        out, smooth = self._finish(grey, [d for d in dets if d["score"] >= cfg.score_threshold])
+        if self.keep_ranked:
+            self.last_ranked = self._finish(grey, dets)[0]
+        self.last_stats = {"proposals": int(len(boxes)), "crops": int(len(crops)),
+                           "crop_px": int(sum((c[2] - c[0]) * (c[3] - c[1]) for c in crops)),
+                           "detections": len(out), "smooth_dropped": smooth}
+        return out
+
+    def _finish(self, grey: NDArray[np.uint8], dets: list[dict]) -> tuple[list[Instance], int]:
+        """Detections merged, grown, refined and filtered into instances; and how many were too smooth."""
+        cfg = self.config
         merged = self._merge(dets)
         if cfg.extend_cut_ends:
             merged = [self._extend(grey, d) for d in merged]
@@ -189,13 +211,10 @@ class MaskRcnnSegmenter:
             y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
             ox, oy = d["offset"]
             out.append(Instance(m[y0:y1, x0:x1].copy(), (int(ox + x0), int(oy + y0)), float(d["score"])))
-        self.last_stats = {"proposals": int(len(boxes)), "crops": int(len(crops)),
-                           "crop_px": int(sum((c[2] - c[0]) * (c[3] - c[1]) for c in crops)),
-                           "detections": len(out), "smooth_dropped": smooth}
-        return out
+        return out, smooth
 
     # ----------------------------------------------------------- helpers
-    def _run_mosaic(self, grey: NDArray[np.uint8], crops: NDArray) -> list[dict]:
+    def _run_mosaic(self, grey: NDArray[np.uint8], crops: NDArray, min_score: float) -> list[dict]:
         """Pack the crops into one canvas (leaf-grey gaps), run the network once, paste per crop.
 
         One call instead of one per crop: the network's fixed costs (RPN,
@@ -208,7 +227,7 @@ class MaskRcnnSegmenter:
         boxes, scores, masks = self.runner(np.ascontiguousarray(inp))
         out = []
         for b, sc, p in zip(np.asarray(boxes), np.asarray(scores), np.asarray(masks)):
-            if sc < cfg.score_threshold:
+            if sc < min_score:
                 continue
             cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
             for crop, (px, py) in zip(crops, places):
