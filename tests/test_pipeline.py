@@ -373,3 +373,28 @@ def test_crossing_bodies_are_flagged_and_a_strike_point_on_the_crossing_is_block
     assert "occluded" in BLOCKING_FLAGS and "overlapping" not in BLOCKING_FLAGS
     assert "overlapping" in b.flags and "occluded" not in b.flags
     assert "overlapping" not in c.flags and "occluded" not in c.flags
+
+
+def test_hole_check_needs_the_leaf_in_front_on_both_sides(locator, monkeypatch):
+    """A candidate far behind the leaf on both sides is a hole; a larva on a low leaf with a higher
+    leaf's edge beside it on one side only is not (the deeper probe decides)."""
+    from types import SimpleNamespace
+    rig = locator.rig
+    fb = rig.f_rect * rig.baseline_mm
+    d_cand = fb / 560.0
+    path = np.column_stack([np.linspace(300, 360, 20), np.full(20, 400.0)])
+    p2d = path[10]
+    grey = np.zeros((rig.calibration.image_size_wh[1], rig.calibration.image_size_wh[0]), np.uint8)
+
+    def verdict(z_probes, valid=(True, True)):
+        res = SimpleNamespace(disparity_px=np.array([fb / z for z in z_probes]), valid=np.array(valid))
+        monkeypatch.setattr(locator, "match_rect", lambda *a, **k: res)
+        tgt = Target(1, Instance(np.ones((4, 60), bool), (300, 398)), body_width_px=12.0)
+        locator._hole_check(tgt, grey, grey, p2d, path, d_cand, 15, None)
+        return "hole" in tgt.flags
+
+    assert verdict((500.0, 500.0))                       # leaf 60 mm in front on both sides: a hole
+    assert verdict((500.0, 900.0), (True, False))        # the one probe that matched says so too
+    assert not verdict((500.0, 560.0))                   # its own leaf on one side: a larva
+    assert not verdict((557.0, 558.0))                   # on the leaf around it
+    assert not verdict((500.0, 500.0), (False, False))   # nothing matched: no verdict
