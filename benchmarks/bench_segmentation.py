@@ -15,8 +15,9 @@ network's floor of 0.3, COCO's own protocol), and the segmenter's time on one fu
 3072x2048 frame (median of 7, segmenters taking turns, ``--threads`` OpenCV threads).
 ``--stereo`` also runs the full `pestloc.pipeline.Locator` (hole check on
 and off) on the default scenes, and prints the 3D error on the unflagged
-larvae it detects, with and without the shadow trim of the `nir` masks (and
-with ``--maskrcnn``, with and without growing its box-cut mask ends). ``--compare-nir OLD_NIR.py`` also scores
+larvae it detects, with and without the shadow trim of the `nir` masks and
+the continuation check (and with ``--maskrcnn``, with and without growing its
+box-cut mask ends, and without the continuation check). ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
 so that timings on a loaded machine compare. Tuning used seeds 0-39;
 report on 1000+.
@@ -217,6 +218,9 @@ def main() -> None:
                   f"prec {det['precision'] or 0:.3f} rec {det['recall'] or 0:.3f} fp {det['fp']} {r['fp_kinds']}")
             if hole == LocatorConfig().hole_check:            # the default pipeline, as users run it
                 _print_3d("nir", scenes, res)
+        loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), continuation_check=False))
+        _print_3d("nir, no continuation check", scenes,
+                  [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
         untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
         loc = Locator(rig, segmenter=untrimmed)
         _print_3d("nir, no shadow trim", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
@@ -229,6 +233,9 @@ def main() -> None:
                                   scale=ScaleHint(cal.left.fx, (400.0, 600.0)), threads=args.threads))):
                 loc = Locator(rig, segmenter=seg)
                 _print_3d(name, scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
+            loc = Locator(rig, segmenter=segs["maskrcnn"], config=replace(LocatorConfig(), continuation_check=False))
+            _print_3d("maskrcnn, no continuation check", scenes,
+                      [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
 
 
 if __name__ == "__main__":

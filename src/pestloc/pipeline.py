@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from .end_checks import body_goes_on
 from .errors import InputError
 from .matching import MatchConfig, match_centroids
 from .rectification import StereoRig
@@ -86,6 +87,8 @@ class LocatorConfig:
     profile_blend: bool = True              # blend silhouette matches into the profile by sin^2 (aperture)
     depth_correction: str = "radius"        # "radius" | "none"
     hole_check: bool = True
+    continuation_check: bool = True         # flag `occluded` where the body goes on past its mask's end
+    continuation_range: tuple[float, float] = (0.6, 2.0)   # end_checks.body_goes_on's score range
     centroid_search: bool = False           # segment the right image too; search near each pair's centroid disparity
     centroid_margin_px: float = 12.0        # half-width of that search (px of disparity)
     centroid_row_tolerance_px: float = 3.0  # a centroid pair's rows must agree this well
@@ -111,6 +114,9 @@ class LocatorConfig:
             raise ValueError(f"depth_correction must be one of ['none', 'radius'], got {self.depth_correction!r}")
         if self.z_tolerance_mm <= 0:
             raise ValueError(f"`z_tolerance_mm` must be > 0, got {self.z_tolerance_mm}")
+        lo, hi = self.continuation_range
+        if not (0 < lo < hi):
+            raise ValueError(f"`continuation_range` must satisfy 0 < lo < hi, got {self.continuation_range}")
 
 
 @dataclass
@@ -258,6 +264,11 @@ class Locator:
                 tgt.flags.append("occluded")
             elif self._cut_end(inst.mask, sp):
                 tgt.flags.append("occluded")
+            else:
+                t = time.perf_counter()
+                if self._goes_on(grey_l, inst, sp):
+                    tgt.flags.append("occluded")   # the mask stops in the middle of the body
+                timings["strike"] += _ms(t)
             if not np.all(np.isfinite(sp.point_xy)):
                 tgt.flags.append("no_strike_point")
                 targets.append(tgt)
@@ -348,6 +359,20 @@ class Locator:
             if np.isfinite(spans).any() and np.nanmax(spans) >= cfg.cut_edge_span:
                 return True
         return False
+
+    def _goes_on(self, grey, inst, sp) -> bool:
+        """The image shows the body going on past an end of its mask (:func:`pestloc.end_checks.body_goes_on`).
+
+        Tuned on seeds 0-79 of `default` (`nir` and `maskrcnn` masks of the
+        unflagged larvae located there): it flagged 7 of 90 `nir` targets, among
+        them all 3 with a 3D error above 1 mm, and 3 of 102 `maskrcnn` targets,
+        2 of its 5 (docs/pipeline.md).
+        """
+        cfg = self.config
+        if not cfg.continuation_check or sp.path_xy is None or {"curled", "truncated", "too_small"} & set(sp.flags):
+            return False
+        return body_goes_on(grey, inst.mask, inst.offset_xy, sp.path_xy, sp.body_width_px,
+                            score_range=cfg.continuation_range)
 
     def _window_for(self, width_px: float) -> int:
         cfg = self.config
