@@ -16,8 +16,9 @@ network's floor of 0.3, COCO's own protocol), and the segmenter's time on one fu
 ``--stereo`` also runs the full `pestloc.pipeline.Locator` (hole check on
 and off) on the default scenes, and prints the 3D error on the unflagged
 larvae it detects, with and without the shadow trim of the `nir` masks and
-the continuation check (and with ``--maskrcnn``, with and without growing its
-box-cut mask ends, and without the continuation check). ``--compare-nir OLD_NIR.py`` also scores
+the continuation check (``LocatorConfig.continuation_check``, off by default;
+and with ``--maskrcnn``, with and without growing its box-cut mask ends, and
+with the continuation check). ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
 so that timings on a loaded machine compare. Tuning used seeds 0-39;
 report on 1000+.
@@ -99,7 +100,8 @@ def _print_3d(name, scenes, results) -> None:
     m = np.abs(err).mean(axis=0)
     print(f"3D, {name}: {len(err)} located of {len(tp)} detected unflagged larvae "
           f"(of {sum(1 for s in scenes for g in s['gt']['larvae'] if not g['flags'])}); mean |dX| / |dY| / |dZ| "
-          f"{m[0]:.3f} / {m[1]:.3f} / {m[2]:.3f} mm, max 3D {n3.max():.2f} mm, {int((n3 > 1).sum())} above 1 mm: "
+          f"{m[0]:.3f} / {m[1]:.3f} / {m[2]:.3f} mm, max 3D {n3.max():.2f} mm, hits (<= 1.4 mm) {int((n3 <= 1.4).sum())}, "
+          f"{int((n3 > 1).sum())} above 1 mm: "
           + ", ".join(f"scene {t['scene']} larva {t['gt_id']} {e:.2f} mm" for t, e in zip(used, n3) if e > 1))
 
 
@@ -218,8 +220,8 @@ def main() -> None:
                   f"prec {det['precision'] or 0:.3f} rec {det['recall'] or 0:.3f} fp {det['fp']} {r['fp_kinds']}")
             if hole == LocatorConfig().hole_check:            # the default pipeline, as users run it
                 _print_3d("nir", scenes, res)
-        loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), continuation_check=False))
-        _print_3d("nir, no continuation check", scenes,
+        loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), continuation_check=True))
+        _print_3d("nir, continuation check on", scenes,
                   [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
         untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
         loc = Locator(rig, segmenter=untrimmed)
@@ -233,8 +235,8 @@ def main() -> None:
                                   scale=ScaleHint(cal.left.fx, (400.0, 600.0)), threads=args.threads))):
                 loc = Locator(rig, segmenter=seg)
                 _print_3d(name, scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
-            loc = Locator(rig, segmenter=segs["maskrcnn"], config=replace(LocatorConfig(), continuation_check=False))
-            _print_3d("maskrcnn, no continuation check", scenes,
+            loc = Locator(rig, segmenter=segs["maskrcnn"], config=replace(LocatorConfig(), continuation_check=True))
+            _print_3d("maskrcnn, continuation check on", scenes,
                       [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
 
 

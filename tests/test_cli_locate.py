@@ -167,3 +167,24 @@ def test_locate_with_centroid_search(tmp_path, data, monkeypatch):
     for ta, tb in zip(a, b):
         if ta["xyz_mm"] and tb["xyz_mm"]:
             np.testing.assert_allclose(ta["xyz_mm"], tb["xyz_mm"], atol=0.05)
+
+
+def test_locate_continuation_check_is_opt_in(tmp_path, data, monkeypatch):
+    """--continuation-check runs the end test on every target; without it the test is never asked."""
+    from pestloc import pipeline
+    _, dirs = data
+    d = dirs[0]
+    base = ["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(d / "calib.json"),
+            "--segmenter", "truth"]
+    asked = []
+    orig = pipeline.body_goes_on
+
+    def spy(*a, **k):
+        asked.append(1)
+        return orig(*a, **k)
+    monkeypatch.setattr(pipeline, "body_goes_on", spy)
+    assert main(base + ["--out", str(tmp_path / "a.json")]) == 0
+    assert not asked
+    assert main(base + ["--continuation-check", "--out", str(tmp_path / "b.json")]) == 0
+    n = len(json.loads((tmp_path / "b.json").read_text())["targets"])
+    assert n >= 1 and len(asked) >= 1

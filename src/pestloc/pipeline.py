@@ -87,7 +87,7 @@ class LocatorConfig:
     profile_blend: bool = True              # blend silhouette matches into the profile by sin^2 (aperture)
     depth_correction: str = "radius"        # "radius" | "none"
     hole_check: bool = True
-    continuation_check: bool = True         # flag `occluded` where the body goes on past its mask's end
+    continuation_check: bool = False        # flag `occluded` where the body goes on past its mask's end
     continuation_range: tuple[float, float] = (0.6, 2.0)   # end_checks.body_goes_on's score range
     centroid_search: bool = False           # segment the right image too; search near each pair's centroid disparity
     centroid_margin_px: float = 12.0        # half-width of that search (px of disparity)
@@ -363,10 +363,12 @@ class Locator:
     def _goes_on(self, grey, inst, sp) -> bool:
         """The image shows the body going on past an end of its mask (:func:`pestloc.end_checks.body_goes_on`).
 
-        Tuned on seeds 0-79 of `default` (`nir` and `maskrcnn` masks of the
-        unflagged larvae located there): it flagged 7 of 90 `nir` targets, among
-        them all 3 with a 3D error above 1 mm, and 3 of 102 `maskrcnn` targets,
-        2 of its 5 (docs/pipeline.md).
+        Off by default (`continuation_check`). Tuned on seeds 0-79 of
+        `default` (`nir` and `maskrcnn` masks of the unflagged larvae located
+        there): it flagged 7 of 90 `nir` targets, among them all 3 with a 3D
+        error above 1 mm, and 3 of 102 `maskrcnn` targets, 2 of its 5; but it
+        also flags 5 % of whole bodies (true masks) that end at a dark region,
+        so it costs more shots than it saves (docs/pipeline.md).
         """
         cfg = self.config
         if not cfg.continuation_check or sp.path_xy is None or {"curled", "truncated", "too_small"} & set(sp.flags):

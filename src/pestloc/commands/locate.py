@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
 
 
 def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
-                  centroid_search: bool = False):
+                  centroid_search: bool = False, continuation_check: bool = False):
     from ..pipeline import Locator, LocatorConfig
     from ..rectification import StereoRig
     from ..segmentation import available
@@ -31,7 +31,8 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
     try:
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
                             workspace_mm=tuple(workspace_mm) if workspace_mm else None,
-                            z_tolerance_mm=z_tolerance_mm, centroid_search=centroid_search)
+                            z_tolerance_mm=z_tolerance_mm, centroid_search=centroid_search,
+                            continuation_check=continuation_check)
     except ValueError as e:
         raise InputError(str(e)) from None
     robot = io.read_extrinsics(extrinsics) if extrinsics else None
@@ -78,10 +79,14 @@ def locate(
         False, "--centroid-search",
         help="Segment the right image too: pair the instances by centroid, search near each pair's "
              "disparity, and fall back on it where a template is too flat (flag centroid_match)."),
+    continuation_check: bool = typer.Option(
+        False, "--continuation-check",
+        help="Do not fire where the image shows the body going on past its mask's end (flag occluded): "
+             "fewer wrong shots, fewer shots (docs/pipeline.md)."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
-                                   centroid_search)
+                                   centroid_search, continuation_check)
     lp, rp = Path(left), Path(right)
     many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
     if not many:
