@@ -51,6 +51,34 @@ def run(cmd: list[str], timeout_s: float) -> tuple[int | None, str, float]:
     return rc, text.rstrip(), time.perf_counter() - t
 
 
+def merge_sections(old: str, sections: dict[str, list[str]], note: str) -> str:
+    """`old` RESULTS.md text with its ``## label`` sections replaced by `sections` (new ones appended).
+
+    The header (everything before the first section) is kept, with `note` added as its last paragraph.
+    """
+    parts = old.split("\n## ")
+    rest = parts[1:]
+    header = "\n\n".join(p for p in parts[0].strip("\n").split("\n\n")
+                         if not p.startswith("The sections "))       # an earlier partial run's note
+    kept: list[tuple[str, str]] = []
+    for chunk in rest:
+        label = chunk.split("\n", 1)[0].strip()
+        kept.append((label, "## " + chunk.rstrip("\n")))
+    done = set()
+    out = [header, "", note, ""]
+    for label, chunk in kept:
+        if label in sections:
+            out.append("\n".join(sections[label]).rstrip("\n"))
+            done.add(label)
+        else:
+            out.append(chunk)
+        out.append("")
+    for label, sec in sections.items():
+        if label not in done:
+            out += ["\n".join(sec).rstrip("\n"), ""]
+    return "\n".join(out).rstrip("\n") + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small counts everywhere")
@@ -81,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{os.cpu_count()} CPUs" + (f", load average {load[0]:.1f} at the start" if load else "")
              + ". Numbers depend on the machine and its load; the scenes are synthetic.", ""]
     failed = 0
+    sections: dict[str, list[str]] = {}
     for label, cmd in jobs:
         print(f"== {label}: {' '.join(Path(c).name if i == 0 else c for i, c in enumerate(cmd))}", flush=True)
         rc, text, wall = run(cmd, args.timeout)
@@ -89,14 +118,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"   {status}, {wall:.0f} s", flush=True)
         shown = " ".join([Path(cmd[0]).name] + [c if not c.startswith(str(ROOT)) else
                                                  os.path.relpath(c, ROOT) for c in cmd[1:]])
-        lines += [f"## {label}", "", f"`{shown}`: {status}, {wall:.0f} s wall.", ""]
+        sec = [f"## {label}", "", f"`{shown}`: {status}, {wall:.0f} s wall.", ""]
         md = args.out / "BENCH.md"
         if label == "pestloc bench" and rc == 0 and md.is_file():
             body = md.read_text().split("\n", 1)[1].lstrip()   # drop its own title
-            lines += [body.replace("\n### ", "\n#### ").replace("\n## ", "\n### "), ""]
+            sec += [body.replace("\n### ", "\n#### ").replace("\n## ", "\n### "), ""]
         else:
-            lines += ["```", text, "```", ""]
-    args.results.write_text("\n".join(lines) + "\n")
+            sec += ["```", text, "```", ""]
+        sections[label] = sec
+    if only is not None and args.results.is_file():
+        # a partial run replaces its own sections of the existing file and keeps the others
+        note = (f"The sections {', '.join(sections)} were re-run on {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M}"
+                f" UTC (`run_all.py --only {args.only}`" + (f", load average {load[0]:.1f} at the start" if load else "")
+                + "); the others are from the run above.")
+        text = merge_sections(args.results.read_text(), sections, note)
+    else:
+        text = "\n".join(lines + [x for sec in sections.values() for x in sec]) + "\n"
+    args.results.write_text(text)
     print(f"wrote {args.results}")
     return 1 if failed else 0
 
