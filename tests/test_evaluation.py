@@ -500,3 +500,42 @@ def test_command_with_the_real_locator_runs_end_to_end(tmp_path, capsys):
     assert rep["detection"]["tp"] == 6 and rep["segmentation"]["ap"] == pytest.approx(1.0)
     assert main(["evaluate", str(scenes), "--segmenter", "bogus", "--out", str(out)]) == 2
     assert "cannot build the locator" in capsys.readouterr().err
+
+
+def test_command_takes_ap_over_the_segmenters_ranked_detections(tmp_path, monkeypatch):
+    """A segmenter with `keep_ranked` (maskrcnn) hands `pestloc evaluate` its detections below the operating
+    threshold: AP is computed over them (COCO's protocol), P/R/F1 over the targets."""
+    import sys
+    import types
+
+    from pestloc.types import Instance
+
+    class RankingSegmenter:
+        keep_ranked = False
+        last_ranked: list = []
+
+    class LocatorConfig:
+        pass
+
+    class Locator:
+        def __init__(self, rig, *, segmenter, config):
+            self.segmenter = RankingSegmenter()
+
+        def locate_dict(self, left, right, *, left_image, right_image, instances=None):
+            assert self.segmenter.keep_ranked        # switched on by the evaluation
+            # larva 3 only scored below the operating threshold: not a target, but ranked
+            self.segmenter.last_ranked = [Instance(np.ones((r.stop - r.start, c.stop - c.start), bool),
+                                                   (c.start, r.start), s)
+                                          for (r, c), s in ((BOXES[1], 0.9), (BOXES[2], 0.8), (BOXES[3], 0.2))]
+            return dict(_perfect(ids=(1, 2)), left_image=left_image, right_image=right_image)
+
+    mod = types.ModuleType("pestloc.pipeline")
+    mod.Locator, mod.LocatorConfig = Locator, LocatorConfig
+    monkeypatch.setitem(sys.modules, "pestloc.pipeline", mod)
+    scenes, out = tmp_path / "scenes", tmp_path / "rep.json"
+    _write_located_scenes(scenes, [_calib(), _calib()])
+    assert main(["evaluate", str(scenes), "--segmenter", "nir", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["detection"]["tp"] == 4 and rep["detection"]["fn"] == 2      # the targets: 2 of 3 per scene
+    assert rep["segmentation"]["ranking"] == "ranked"
+    assert rep["segmentation"]["ap50"] == pytest.approx(1.0)                 # all 3 larvae in the ranking
