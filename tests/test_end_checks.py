@@ -80,7 +80,38 @@ def test_short_paths_and_bad_widths_give_no_scores():
     assert continuation_scores(img, crop, off, sp.path_xy, 0.0) == []
 
 
-def test_locator_config_checks_the_range():
+@pytest.mark.parametrize("rng", [(1.0, 0.5), (0.0, 2.0), (float("nan"), 2.0), (0.6, float("nan"))])
+def test_locator_config_checks_the_range(rng):
     from pestloc.pipeline import LocatorConfig
     with pytest.raises(ValueError, match="continuation_range"):
-        LocatorConfig(continuation_range=(1.0, 0.5))
+        LocatorConfig(continuation_range=rng)
+
+
+def test_black_surroundings_give_no_verdict_and_no_warning():
+    img = np.zeros((200, 220), np.uint8)                # leaf and body both 0: nothing to divide by
+    crop, off, sp = _mask_to(100)
+    assert all(np.isnan(continuation_scores(img, crop, off, sp.path_xy, sp.body_width_px)))
+
+
+def test_the_locator_flags_a_mask_that_stops_in_the_body_only_when_asked():
+    from dataclasses import replace
+
+    from pestloc.pipeline import Locator, LocatorConfig
+    from pestloc.rectification import StereoRig
+    from pestloc.synthetic import default_calibration, roi_calibration
+    from pestloc.types import Instance
+    rig = StereoRig.from_calibration(roi_calibration(default_calibration(rng=0), (1000, 700, 400, 300)))
+    left = np.full((300, 400), 150, np.uint8)
+    cv2.line(left, (100, 150), (260, 150), 60, thickness=16)
+    left = cv2.GaussianBlur(left, (0, 0), 0.8)
+    right = np.roll(left, -250, axis=1)                  # about 500 mm away
+    full = np.zeros((300, 400), bool)
+    full[_capsule((300, 400), (100, 150), (180, 150), 16)] = True   # half the body
+    ys, xs = np.nonzero(full)
+    cut = Instance(full[ys.min():ys.max() + 1, xs.min():xs.max() + 1], (int(xs.min()), int(ys.min())))
+    flags = {}
+    for on in (False, True):
+        loc = Locator(rig, segmenter="nir", config=replace(LocatorConfig(), continuation_check=on))
+        det = loc.locate(left, right, instances=[cut])
+        flags[on] = det.targets[0].flags
+    assert "occluded" in flags[True] and "occluded" not in flags[False]

@@ -196,6 +196,13 @@ def test_ranked_detections_keep_low_scores_and_leave_the_output_unchanged():
     assert [np.array_equal(i.mask, j.mask) for i, j in zip(a, b)] == [True] * len(a)
     assert plain.last_ranked == [] and len(a) >= 1
     assert len(ranked.last_ranked) > len(b) and min(i.score for i in ranked.last_ranked) < 0.9
+    # cut at the operating threshold, the ranked list is the output
+    top = [i for i in ranked.last_ranked if i.score >= cfg.score_threshold]
+    assert [(i.offset_xy, i.score) for i in top] == [(i.offset_xy, i.score) for i in b]
+    assert all(np.array_equal(i.mask, j.mask) for i, j in zip(top, b))
+    ranked.keep_ranked = False                            # never stale: reset on every call
+    ranked.segment(img)
+    assert ranked.last_ranked == []
 
 
 @pytest.mark.parametrize("length", [450, 540, 600, 800])

@@ -99,7 +99,7 @@ def continuation_scores(grey: NDArray[np.uint8], mask: NDArray[np.bool_], offset
         strip = _sample(g, big, tip, t, n, (0.3, 1.3), (-0.25, 0.25), w)
         flanks = [_sample(g, big, tip, t, n, (0.3, 1.3), u, w) for u in ((0.9, 1.5), (-1.5, -0.9))]
         leaf = np.nanmax(flanks) if np.isfinite(flanks).any() else float("nan")
-        if not (np.isfinite(strip) and np.isfinite(leaf)) or leaf - body < min_contrast * leaf:
+        if not (np.isfinite(strip) and np.isfinite(leaf)) or leaf - body <= 0 or leaf - body < min_contrast * leaf:
             out.append(float("nan"))
             continue
         out.append(float((leaf - strip) / (leaf - body)))

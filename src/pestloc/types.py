@@ -135,6 +135,20 @@ class Instance:
     def area_px(self) -> int:
         return int(np.count_nonzero(self.mask))
 
+    def iou(self, other: "Instance") -> float:
+        """Mask IoU with another instance, both placed in the full image (0 when both are empty)."""
+        ax, ay = self.offset_xy
+        bx, by = other.offset_xy
+        ah, aw = self.mask.shape
+        bh, bw = other.mask.shape
+        x0, y0 = min(ax, bx), min(ay, by)
+        ma = np.zeros((max(ay + ah, by + bh) - y0, max(ax + aw, bx + bw) - x0), bool)
+        mb = ma.copy()
+        ma[ay - y0:ay - y0 + ah, ax - x0:ax - x0 + aw] = self.mask
+        mb[by - y0:by - y0 + bh, bx - x0:bx - x0 + bw] = other.mask
+        u = int(np.count_nonzero(ma | mb))
+        return float(np.count_nonzero(ma & mb)) / u if u else 0.0
+
     def full_mask(self, image_shape_hw: tuple[int, int]) -> NDArray[np.bool_]:
         """The mask pasted into a full ``(H, W)`` image (clipped at the borders)."""
         H, W = image_shape_hw

@@ -203,14 +203,17 @@ def locate_scenes(root: Path, scene_dirs: list[Path], names: list[str], *, segme
                 from ..segmentation.base import instances_from_labels
                 kwargs["instances"] = instances_from_labels(truths[i].left_instances)
             seg = getattr(loc, "segmenter", None)
-            if ranked is not None and hasattr(seg, "keep_ranked"):
+            # a locator that also segments the right image (centroid search) would leave that image's list
+            rank = (ranked is not None and hasattr(seg, "keep_ranked")
+                    and not getattr(getattr(loc, "config", None), "centroid_search", False))
+            if rank:
                 seg.keep_ranked = True
             results[i] = loc.locate_dict(left, right, left_image=f"{name}/left.png",
                                          right_image=f"{name}/right.png", **kwargs)
-            if ranked is not None and getattr(seg, "keep_ranked", False):
+            if rank:
                 from ..results import instance_to_rle
                 hw = left.shape[:2]
-                ranked[i] = [{"mask_rle": instance_to_rle(d, hw), "score": float(d.score)} for d in seg.last_ranked]
+                ranked[i] = [{"mask_rle": instance_to_rle(r, hw), "score": float(r.score)} for r in seg.last_ranked]
         except _LocatorBuildError:
             raise
         except PestLocError as e:

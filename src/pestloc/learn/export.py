@@ -81,23 +81,7 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, opset: int = 17, inf
 
 def mask_iou_pairs(a: list, b: list) -> list[float]:
     """Best mask IoU of each instance of `a` among those of `b` (full-image placement)."""
-    out = []
-    for ia in a:
-        best = 0.0
-        ax, ay = ia.offset_xy
-        ah, aw = ia.mask.shape
-        for ib in b:
-            bx, by = ib.offset_xy
-            bh, bw = ib.mask.shape
-            x0, y0, x1, y1 = min(ax, bx), min(ay, by), max(ax + aw, bx + bw), max(ay + ah, by + bh)
-            ma = np.zeros((y1 - y0, x1 - x0), bool)
-            mb = ma.copy()
-            ma[ay - y0:ay - y0 + ah, ax - x0:ax - x0 + aw] = ia.mask
-            mb[by - y0:by - y0 + bh, bx - x0:bx - x0 + bw] = ib.mask
-            u = (ma | mb).sum()
-            best = max(best, float((ma & mb).sum() / u) if u else 0.0)
-        out.append(best)
-    return out
+    return [max((ia.iou(ib) for ib in b), default=0.0) for ia in a]
 
 
 def compare_torch_onnx(checkpoint: str | Path, onnx_path: str | Path, images: list[np.ndarray], **segmenter_kw) -> dict:

@@ -59,7 +59,7 @@ class MaskRcnnConfig:
     merge_overlap: float = 0.5           # intersection / smaller area above this: one larva
     mosaic: bool = True                  # one network call per frame (False: one per crop)
     mosaic_gap_px: int = 32              # leaf-grey gap between crops packed into one network input
-    mosaic_width_px: int = 1024          # canvas width (wider crops widen it)
+    mosaic_width_px: int = 1024          # reference canvas width: 3/4-2x of it are tried (`_pack`)
     merge_crops: bool = False            # overlapping / nearby crops joined where that shrinks the mosaic
                                          # (with `mosaic` only):
                                          # 18 % faster, F1 -0.01 to -0.02 held out (docs/maskrcnn.md)
@@ -160,13 +160,17 @@ class MaskRcnnSegmenter:
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
         """Larva instances of one ``(H, W)`` grey or BGR uint8 image, as mask crops.
 
-        With ``keep_ranked``, `last_ranked` also gets the instances of every
-        detection the network returned (down to the exported model's own
-        floor, 0.3), put through the same merging and mask steps on their own:
-        the ranked list that COCO's AP is computed over.
+        With ``keep_ranked``, `last_ranked` gets the ranked list that COCO's
+        AP is computed over: the output itself, then the instances of the
+        detections below the operating threshold (down to the exported
+        model's own floor, 0.3; put through the same merging and mask steps
+        among themselves) that do not repeat an output instance (mask IoU
+        < 0.5). Cut at the threshold, it is the output. It is reset on every
+        call (empty without ``keep_ranked``).
         """
         from .nir import check_image
 
+        self.last_ranked = []
         grey = check_image(image)
         H, W = grey.shape
         cfg = self.config
@@ -184,7 +188,8 @@ class MaskRcnnSegmenter:
             dets = [d for c in crops for d in self._run_mosaic(grey, c[None], floor)]
         out, smooth = self._finish(grey, [d for d in dets if d["score"] >= cfg.score_threshold])
         if self.keep_ranked:
-            self.last_ranked = self._finish(grey, dets)[0]
+            low = self._finish(grey, [d for d in dets if d["score"] < cfg.score_threshold])[0]
+            self.last_ranked = out + [b for b in low if all(b.iou(a) < 0.5 for a in out)]
         self.last_stats = {"proposals": int(len(boxes)), "crops": int(len(crops)),
                            "crop_px": int(sum((c[2] - c[0]) * (c[3] - c[1]) for c in crops)),
                            "detections": len(out), "smooth_dropped": smooth}
@@ -407,8 +412,9 @@ class MaskRcnnSegmenter:
 def _pack(grey: NDArray[np.uint8], crops: NDArray, multiple: int, gap: int, width: int):
     """Pack crops into a canvas filled with the bright-leaf grey level, `gap` pixels between them.
 
-    Bottom-left skyline packing (tallest first), tried at a few canvas
-    widths from `width` up; the canvas with the least area wins, since the
+    Bottom-left skyline packing (tallest first), tried at canvas widths of
+    3/4, 1, 5/4, 3/2 and 2 times `width` (each at least the widest crop plus
+    its gaps); the canvas with the least area wins, since the
     network's cost grows with its input's area. Returns the top-left canvas
     position of each crop and the canvas, whose sides are multiples of
     `multiple`.
@@ -526,7 +532,9 @@ def body_texture(grey: NDArray[np.uint8], d: dict) -> float:
     divided by the leaf level around it (`_darkness_window`'s ring). A
     larva's segments and the bright rims of its folds keep it up; a dark
     vein or a smooth shadow is flat (the `nir` segmenter's texture cue).
-    Returns nan where the mask has no core or no leaf around it.
+    Returns nan where the mask has no core or no leaf around it, or where
+    `_darkness_window` finds no body darker than its leaf (the floor then
+    keeps the detection).
     """
     win = _darkness_window(grey, d, 16, 7, min_body_px=1)
     if win is None:
