@@ -49,6 +49,10 @@ BLOCKING_FLAGS = frozenset({"low_match", "outside_depth_range", "outside_workspa
                             "occluded", "too_small"})
 
 
+# strike-point flags under which a mask's ends say nothing (no real tip, or one cut by the border)
+_NO_END_TESTS = frozenset({"curled", "truncated", "too_small"})
+
+
 @dataclass(frozen=True)
 class LocatorConfig:
     depth_range_mm: tuple[float, float] = (400.0, 600.0)
@@ -264,7 +268,7 @@ class Locator:
                 tgt.flags.append("occluded")
             elif self._cut_end(inst.mask, sp):
                 tgt.flags.append("occluded")
-            else:
+            elif cfg.continuation_check:
                 t = time.perf_counter()
                 if self._goes_on(grey_l, inst, sp):
                     tgt.flags.append("occluded")   # the mask stops in the middle of the body
@@ -348,7 +352,7 @@ class Locator:
         Ends cut by the image border are ``truncated`` already.
         """
         cfg = self.config
-        if sp.path_xy is None or len(sp.path_xy) < 3 or {"curled", "truncated", "too_small"} & set(sp.flags):
+        if sp.path_xy is None or len(sp.path_xy) < 3 or _NO_END_TESTS & set(sp.flags):
             return False
         if cfg.cut_end_ratio > 0:
             ratios = end_width_ratios(mask, sp.path_xy, sp.body_width_px)
@@ -363,18 +367,17 @@ class Locator:
     def _goes_on(self, grey, inst, sp) -> bool:
         """The image shows the body going on past an end of its mask (:func:`pestloc.end_checks.body_goes_on`).
 
-        Off by default (`continuation_check`). Tuned on seeds 0-79 of
+        Called only with `continuation_check` (off by default). Tuned on seeds 0-79 of
         `default` (`nir` and `maskrcnn` masks of the unflagged larvae located
         there): it flagged 7 of 90 `nir` targets, among them all 3 with a 3D
         error above 1 mm, and 3 of 102 `maskrcnn` targets, 2 of its 5; but it
         also flags 5 % of whole bodies (true masks) that end at a dark region,
         so it costs more shots than it saves (docs/pipeline.md).
         """
-        cfg = self.config
-        if not cfg.continuation_check or sp.path_xy is None or {"curled", "truncated", "too_small"} & set(sp.flags):
+        if sp.path_xy is None or _NO_END_TESTS & set(sp.flags):
             return False
         return body_goes_on(grey, inst.mask, inst.offset_xy, sp.path_xy, sp.body_width_px,
-                            score_range=cfg.continuation_range)
+                            score_range=self.config.continuation_range)
 
     def _window_for(self, width_px: float) -> int:
         cfg = self.config

@@ -141,13 +141,14 @@ class Instance:
         bx, by = other.offset_xy
         ah, aw = self.mask.shape
         bh, bw = other.mask.shape
-        x0, y0 = min(ax, bx), min(ay, by)
-        ma = np.zeros((max(ay + ah, by + bh) - y0, max(ax + aw, bx + bw) - x0), bool)
-        mb = ma.copy()
-        ma[ay - y0:ay - y0 + ah, ax - x0:ax - x0 + aw] = self.mask
-        mb[by - y0:by - y0 + bh, bx - x0:bx - x0 + bw] = other.mask
-        u = int(np.count_nonzero(ma | mb))
-        return float(np.count_nonzero(ma & mb)) / u if u else 0.0
+        x0, y0 = max(ax, bx), max(ay, by)                  # the boxes' intersection
+        x1, y1 = min(ax + aw, bx + bw), min(ay + ah, by + bh)
+        inter = 0
+        if x1 > x0 and y1 > y0:
+            inter = int(np.count_nonzero(self.mask[y0 - ay:y1 - ay, x0 - ax:x1 - ax]
+                                         & other.mask[y0 - by:y1 - by, x0 - bx:x1 - bx]))
+        union = self.area_px + other.area_px - inter
+        return inter / union if union else 0.0
 
     def full_mask(self, image_shape_hw: tuple[int, int]) -> NDArray[np.bool_]:
         """The mask pasted into a full ``(H, W)`` image (clipped at the borders)."""
