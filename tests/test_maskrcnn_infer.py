@@ -1,5 +1,6 @@
 """The crop-based learned segmenter without a network: proposals, crop layout, mask pasting, merging."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -27,6 +28,27 @@ def test_propose_finds_a_dark_bar_and_ignores_flat_leaves():
     assert x0 <= 300 and y0 <= 200 and x1 >= 460 and y1 >= 214
     assert x1 - x0 < 180 and y1 - y0 < 30
     assert propose(np.full((480, 800), 170, np.uint8), ProposalConfig(scale=SCALE)).shape == (0, 4)
+
+
+def test_a_bar_joined_to_faint_soil_is_still_proposed():
+    # Soil's texture is faintly dark everywhere against its own closing, so a larva lying half on
+    # it joins one huge region whose clearly dark share is far below the floor: without the core
+    # rescue nothing is proposed there (the held-out misses that lay across a leaf edge).
+    rng = np.random.default_rng(0)
+    img = bar_image()
+    soil = cv2.GaussianBlur(rng.normal(0, 1, (480, 360)), (0, 0), 2.0)
+    img[:, :360] = np.clip(80 + 8 * soil / soil.std(), 0, 255).astype(np.uint8)
+    img[200:214, 300:460] = 70
+    assert propose(img, ProposalConfig(scale=SCALE, rescue_cores=False)).shape == (0, 4)
+    boxes = propose(img, ProposalConfig(scale=SCALE))
+    on_bar = [b for b in boxes.tolist() if b[0] <= 380 and b[2] >= 455 and b[1] <= 200 and b[3] >= 214]
+    assert len(on_bar) == 1 and on_bar[0][3] - on_bar[0][1] < 30     # the bar, not the soil around it
+    # a small faint region (a shadow, a stain) is no join: its cores are not rescued
+    small = np.full((480, 800), 170, np.uint8)
+    small[100:140, 100:140] = 145
+    small[118:122, 110:130] = 60
+    assert propose(small, ProposalConfig(scale=SCALE)).shape == (0, 4)
+    assert propose(small, ProposalConfig(scale=SCALE, rescue_min_area_mm2=0.0)).shape == (1, 4)
 
 
 def test_layout_covers_every_box_with_margin_and_tiles_big_ones():

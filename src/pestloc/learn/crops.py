@@ -37,6 +37,12 @@ class ProposalConfig:
     min_area_mm2: float = 3.0            # over the whole depth range (the far end)
     min_length_mm: float = 4.0
     min_background: float = 0.25         # share of the bright leaf level below which = soil
+    rescue_cores: bool = True            # a region failing only `min_peak_share` (a larva joined to a
+                                         # big faint one, soil's texture, a leaf edge's shadow) still
+                                         # proposes its clearly dark cores (docs/maskrcnn.md) ...
+    rescue_darkness: float = 0.4         # ... the pixels at least this dark ...
+    rescue_min_area_mm2: float = 250.0   # ... of a faint region this big (two of the largest larvae;
+                                         # smaller faint regions are shadows and stains, not joins)
     scale: ScaleHint = ScaleHint()
 
     def __post_init__(self) -> None:
@@ -44,10 +50,20 @@ class ProposalConfig:
             raise ValueError(f"`detect_scale` must be in (0, 1], got {self.detect_scale}")
         if not 0 < self.min_darkness < 1:
             raise ValueError(f"`min_darkness` must be in (0, 1), got {self.min_darkness}")
+        if not 0 < self.rescue_darkness < 1:
+            raise ValueError(f"`rescue_darkness` must be in (0, 1), got {self.rescue_darkness}")
+        if not (np.isfinite(self.rescue_min_area_mm2) and self.rescue_min_area_mm2 >= 0):
+            raise ValueError(f"`rescue_min_area_mm2` must be >= 0, got {self.rescue_min_area_mm2}")
 
 
 def propose(image: NDArray[np.uint8], config: ProposalConfig = ProposalConfig()) -> NDArray[np.int64]:
     """Boxes of dark regions that might hold a larva.
+
+    A region is its connected pixels at least `min_darkness` dark; it is
+    proposed when a `min_peak_share` of it is `min_peak_darkness` dark. A
+    big region that fails only that share (`rescue_min_area_mm2` or more:
+    a larva joined to textured soil or a leaf edge's shadow) proposes its
+    own `rescue_darkness` cores instead (`rescue_cores`).
 
     Parameters
     ----------
@@ -86,12 +102,20 @@ def propose(image: NDArray[np.uint8], config: ProposalConfig = ProposalConfig())
     peak = np.bincount(lab[d8 >= int(np.ceil(cfg.min_peak_darkness * 255))], minlength=n)
     amin = cfg.min_area_mm2 * (f / z1 * ds) ** 2
     lmin = cfg.min_length_mm * f / z1 * ds
-    keep = [i for i in range(1, n)
-            if st[i, cv2.CC_STAT_AREA] >= amin and max(st[i, 2], st[i, 3]) >= lmin
-            and peak[i] >= cfg.min_peak_share * st[i, cv2.CC_STAT_AREA]]
-    if not keep:
-        return np.zeros((0, 4), np.int64)
+    sized = [i for i in range(1, n) if st[i, cv2.CC_STAT_AREA] >= amin and max(st[i, 2], st[i, 3]) >= lmin]
+    keep = [i for i in sized if peak[i] >= cfg.min_peak_share * st[i, cv2.CC_STAT_AREA]]
     s = st[keep]
+    faint = [i for i in sized if peak[i] < cfg.min_peak_share * st[i, cv2.CC_STAT_AREA]
+             and st[i, cv2.CC_STAT_AREA] >= cfg.rescue_min_area_mm2 * (f / z1 * ds) ** 2]
+    if cfg.rescue_cores and faint:
+        # A larva lying half over soil or in a leaf edge's shadow joins the faint region around it,
+        # whose clearly dark share is then far below the floor; its own core still stands out.
+        cores = (np.isin(lab, faint) & (d8 >= int(np.ceil(cfg.rescue_darkness * 255)))).astype(np.uint8)
+        _, _, s2, _ = cv2.connectedComponentsWithStats(cores, connectivity=8)
+        ok = (s2[1:, cv2.CC_STAT_AREA] >= amin) & (np.maximum(s2[1:, 2], s2[1:, 3]) >= lmin)
+        s = np.concatenate([s, s2[1:][ok]])
+    if not len(s):
+        return np.zeros((0, 4), np.int64)
     order = np.argsort(-s[:, cv2.CC_STAT_AREA], kind="stable")
     s = s[order]
     x0 = np.floor(s[:, 0] / ds) - 2

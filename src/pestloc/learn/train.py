@@ -73,7 +73,9 @@ class CropSampler:
         self.cfg = model_cfg
         self.augment_cfg = augment_cfg or AugmentConfig()
         self.images, self.masks, centres, kinds = [], [], [], []
-        prop = proposals or ProposalConfig()
+        # The shipped model was sampled without the proposals' core rescue (added later): kept so
+        # that its recipe reproduces bit for bit. Inference proposes with it (docs/maskrcnn.md).
+        prop = proposals or ProposalConfig(rescue_cores=False)
         for i, s in enumerate(dataset.samples):
             img = s.load_image()
             grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
