@@ -1,5 +1,7 @@
 """The crop-based learned segmenter without a network: proposals, crop layout, mask pasting, merging."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from pestloc.segmentation.base import ScaleHint
 from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
 
 SCALE = ScaleHint(focal_px=2500.0)
-F1_FLOOR = 0.85  # measured 0.933 (21 of 24 larvae, no false positive) with the shipped model
+F1_FLOOR = 0.85  # measured 0.957 (22 of 24 larvae, no false positive) with the shipped model
 
 
 def bar_image(x0=300, x1=460, y0=200, y1=214, shape=(480, 800)):
@@ -41,14 +43,29 @@ def test_a_bar_joined_to_faint_soil_is_still_proposed():
     img[200:214, 300:460] = 70
     assert propose(img, ProposalConfig(scale=SCALE, rescue_cores=False)).shape == (0, 4)
     boxes = propose(img, ProposalConfig(scale=SCALE))
-    on_bar = [b for b in boxes.tolist() if b[0] <= 380 and b[2] >= 455 and b[1] <= 200 and b[3] >= 214]
-    assert len(on_bar) == 1 and on_bar[0][3] - on_bar[0][1] < 30     # the bar, not the soil around it
-    # a small faint region (a shadow, a stain) is no join: its cores are not rescued
-    small = np.full((480, 800), 170, np.uint8)
-    small[100:140, 100:140] = 145
-    small[118:122, 110:130] = 60
-    assert propose(small, ProposalConfig(scale=SCALE)).shape == (0, 4)
-    assert propose(small, ProposalConfig(scale=SCALE, rescue_min_area_mm2=0.0)).shape == (1, 4)
+    # the bar's part on the leaf (x >= 360; its part on the soil is no darker than the soil), not
+    # the soil around it; the crop's margin then shows the network the rest
+    on_bar = [b for b in boxes.tolist() if b[0] <= 362 and b[2] >= 460 and b[1] <= 200 and b[3] >= 214]
+    assert len(on_bar) == 1 and on_bar[0][3] - on_bar[0][1] < 30
+
+
+@pytest.mark.parametrize("detect_scale", [0.5, 1.0])
+def test_core_rescue_needs_a_big_faint_region(detect_scale):
+    # A faint square with a dark core: rescued only when the square is at least rescue_min_area_mm2
+    # (at the far depth's scale, as the other floors), whatever the detection scale.
+    f, z1 = SCALE.focal_px, SCALE.depth_range_mm[1]
+    floor_mm2 = 250.0
+    side_px = np.sqrt(floor_mm2) * f / z1                 # full-resolution side of a 250 mm^2 square
+    rng = np.random.default_rng(1)
+    for k, rescued in ((0.8, False), (1.6, True)):
+        s = int(round(k * side_px))
+        img = np.full((480, 800), 170, np.uint8)
+        soil = cv2.GaussianBlur(rng.normal(0, 1, (s, s)), (0, 0), 2.0)
+        img[100:100 + s, 100:100 + s] = np.clip(80 + 8 * soil / soil.std(), 0, 255).astype(np.uint8)
+        img[100 + s // 2 - 2:100 + s // 2 + 2, 100 + s // 2 - 15:100 + s // 2 + 15] = 30   # a 4 x 30 px core
+        cfg = ProposalConfig(scale=SCALE, detect_scale=detect_scale, rescue_min_area_mm2=floor_mm2)
+        assert propose(img, replace(cfg, rescue_cores=False)).shape == (0, 4)
+        assert propose(img, cfg).shape == ((1, 4) if rescued else (0, 4)), (k, detect_scale)
 
 
 def test_layout_covers_every_box_with_margin_and_tiles_big_ones():
@@ -337,6 +354,10 @@ def test_config_validation():
         CropLayout(margin_px=200)
     with pytest.raises(ValueError, match="extend_reach"):
         MaskRcnnConfig(extend_reach=0)
+    with pytest.raises(ValueError, match="rescue_darkness"):
+        ProposalConfig(rescue_darkness=0.1)          # not above min_darkness: the cores would be the region
+    with pytest.raises(ValueError, match="rescue_min_area_mm2"):
+        ProposalConfig(rescue_min_area_mm2=-1.0)
 
 
 def test_shipped_model_segments_generated_larvae():

@@ -6,9 +6,11 @@ few pixels. So the learned segmenter runs at full resolution on crops around
 *proposals*: regions darker than the leaf around them, found at half
 resolution by the same relative-darkness measure as the `nir` segmenter but
 with a generous threshold and no shape or appearance filters (the network
-decides). Training samples crops the same way, so the model sees at training
-time what it will see at inference: larvae, and the shadows, veins, frass and
-holes that a darkness threshold also lets through.
+decides). Training samples crops the same way (before the core rescue of
+faint regions, which came after the shipped model: see `ProposalConfig`), so
+the model sees at training time what it will see at inference: larvae, and
+the shadows, veins, frass and holes that a darkness threshold also lets
+through.
 
 Everything here is NumPy/OpenCV; the network code is in `pestloc.learn.model`.
 """
@@ -50,8 +52,8 @@ class ProposalConfig:
             raise ValueError(f"`detect_scale` must be in (0, 1], got {self.detect_scale}")
         if not 0 < self.min_darkness < 1:
             raise ValueError(f"`min_darkness` must be in (0, 1), got {self.min_darkness}")
-        if not 0 < self.rescue_darkness < 1:
-            raise ValueError(f"`rescue_darkness` must be in (0, 1), got {self.rescue_darkness}")
+        if not self.min_darkness < self.rescue_darkness < 1:
+            raise ValueError(f"`rescue_darkness` must be in (min_darkness, 1), got {self.rescue_darkness}")
         if not (np.isfinite(self.rescue_min_area_mm2) and self.rescue_min_area_mm2 >= 0):
             raise ValueError(f"`rescue_min_area_mm2` must be >= 0, got {self.rescue_min_area_mm2}")
 
@@ -110,7 +112,9 @@ def propose(image: NDArray[np.uint8], config: ProposalConfig = ProposalConfig())
     if cfg.rescue_cores and faint:
         # A larva lying half over soil or in a leaf edge's shadow joins the faint region around it,
         # whose clearly dark share is then far below the floor; its own core still stands out.
-        cores = (np.isin(lab, faint) & (d8 >= int(np.ceil(cfg.rescue_darkness * 255)))).astype(np.uint8)
+        in_faint = np.zeros(n, bool)
+        in_faint[faint] = True
+        cores = (in_faint[lab] & (d8 >= int(np.ceil(cfg.rescue_darkness * 255)))).astype(np.uint8)
         _, _, s2, _ = cv2.connectedComponentsWithStats(cores, connectivity=8)
         ok = (s2[1:, cv2.CC_STAT_AREA] >= amin) & (np.maximum(s2[1:, 2], s2[1:, 3]) >= lmin)
         s = np.concatenate([s, s2[1:][ok]])
