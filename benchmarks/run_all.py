@@ -20,6 +20,7 @@ import argparse
 import datetime as dt
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -71,11 +72,18 @@ def _split_sections(text: str) -> tuple[str, list[tuple[str, str]]]:
 def merge_sections(old: str, sections: dict[str, list[str]], note: str) -> str:
     """`old` RESULTS.md text with its ``## label`` sections replaced by `sections` (new ones appended).
 
-    The header (everything before the first section) is kept, earlier notes included, with `note`
-    added as its last paragraph; each section's first line says when it was run.
+    The header (everything before the first section) is kept, with `note` added as its last
+    paragraph; an earlier note of a partial run is dropped when this run re-ran all of its
+    sections. Each section's first line says when it was run.
     """
     header, kept = _split_sections(old)
-    out = [header, "", note, ""]
+    paras = []
+    for para in header.split("\n\n"):
+        m = re.match(r"The sections (.+?) were re-run on ", para.strip())
+        if m and set(m.group(1).split(", ")) <= set(sections):
+            continue                       # every section it speaks of is replaced now
+        paras.append(para.strip("\n"))
+    out = ["\n\n".join(p for p in paras if p), "", note, ""]
     done = set()
     for label, chunk in kept:
         if label in sections:

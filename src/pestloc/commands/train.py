@@ -54,6 +54,10 @@ def train(
     threads: int = typer.Option(0, "--threads", help="Torch threads (0: torch's default)."),
     max_iters: int = typer.Option(0, "--max-iters", help="Stop after this many iterations (0: no limit)."),
     val_images: int = typer.Option(0, "--val-images", help="Validate on at most this many images (0: all)."),
+    rescue_proposals: bool = typer.Option(False, "--rescue-proposals/--no-rescue-proposals",
+                                          help="Also sample crops around the dark cores of big faint regions "
+                                               "(soil, leaf-edge shadows), as inference proposes; off: the "
+                                               "shipped model's sampling."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the crop-based Mask R-CNN; validation mask AP after every epoch."""
@@ -81,7 +85,8 @@ def train(
     model_cfg = ModelConfig() if backbone == "lite" else ModelConfig.reference()
     tl = trainable_layers if trainable_layers is not None else (3 if weights is not None else 5)
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, optimizer=optimizer, lr=lr, momentum=momentum,
-                      seed=seed, threads=threads, max_iters=max_iters, val_images=val_images)
+                      seed=seed, threads=threads, max_iters=max_iters, val_images=val_images,
+                      rescue_proposals=rescue_proposals)
     typer.echo(f"training on {len(train_set)} images ({train_set.n_instances} larvae), "
                f"validating on {len(val_set)}; writing {out}")
     summary = run_training(train_set, val_set, out, model_cfg=model_cfg, train_cfg=cfg, weights=weights,

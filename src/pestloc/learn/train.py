@@ -57,6 +57,8 @@ class TrainConfig:
     val_images: int = 0                  # validate on at most this many images (0: all)
     max_iters: int = 0                   # stop early after this many iterations (0: no limit)
     augment: bool = True                 # off: crops as they are (overfitting checks)
+    rescue_proposals: bool = False       # sample proposal crops with the core rescue of big faint regions
+                                         # too, as inference proposes (off: the shipped model's sampling)
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -75,9 +77,9 @@ class CropSampler:
         self.cfg = model_cfg
         self.augment_cfg = augment_cfg or AugmentConfig()
         self.images, self.masks, centres, kinds = [], [], [], []
-        # The shipped model was sampled without the proposals' core rescue (added later): kept so
-        # that its recipe gives the same weights bit for bit. Inference, and so the validation after
-        # each epoch, proposes with it (docs/maskrcnn.md).
+        # Without the proposals' core rescue unless asked (`TrainConfig.rescue_proposals`): the shipped
+        # model was sampled before it existed, and its recipe gives the same weights bit for bit.
+        # Inference, and so the validation after each epoch, proposes with it (docs/maskrcnn.md).
         prop = proposals or ProposalConfig(rescue_cores=False)
         for i, s in enumerate(dataset.samples):
             img = s.load_image()
@@ -222,7 +224,7 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
         model = build_model(model_cfg, trainable_backbone_layers=trainable_backbone_layers)
         ck = None
     init = load_initial_weights(model, weights) if weights is not None and resume is None else None
-    sampler = CropSampler(train_set, model_cfg,
+    sampler = CropSampler(train_set, model_cfg, proposals=ProposalConfig(rescue_cores=train_cfg.rescue_proposals),
                           augment_cfg=None if train_cfg.augment else AugmentConfig.identity())
     per_epoch = int(math.ceil(len(sampler) / train_cfg.batch_size))
     total = per_epoch * train_cfg.epochs
