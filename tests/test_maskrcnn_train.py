@@ -63,6 +63,39 @@ def test_resume_continues_from_the_checkpoint(overfit):
     assert [e["at_iteration"] for e in starts] == [0, 100]     # it went on from the checkpoint
 
 
+def test_rescue_proposals_reach_the_crop_sampler(overfit, monkeypatch, tmp_path):
+    import pestloc.learn.train as T
+
+    ds, _, _ = overfit
+    seen = []
+
+    class Recording(T.CropSampler):
+        def __init__(self, *a, proposals=None, **k):
+            seen.append(proposals)
+            super().__init__(*a, proposals=proposals, **k)
+
+    monkeypatch.setattr(T, "CropSampler", Recording)
+    for flag in (False, True):
+        cfg = TrainConfig(batch_size=1, max_iters=1, augment=False, threads=2, rescue_proposals=flag)
+        T.train(ds, None, tmp_path / str(flag), train_cfg=cfg, progress=False, log=lambda s: None)
+    assert [p.rescue_cores for p in seen] == [False, True]
+
+
+def test_the_sampler_proposes_without_the_core_rescue_unless_asked(tmp_path):
+    # `hard` scenes with soil in view: the rescue adds proposal crops there; the default sampling is
+    # the shipped model's (no rescue), so that its recipe still gives the same weights.
+    from pestloc.learn.crops import ProposalConfig
+    from pestloc.learn.train import CropSampler
+
+    write_dataset(tmp_path, n_scenes=3, seed=6000, config=PRESETS["hard"], roi=(768, 512, 1536, 1024),
+                  progress=False, right=False)
+    ds = load_coco(tmp_path / "coco_left.json")
+    n = {k: int((CropSampler(ds, ModelConfig(), proposals=p).kinds == 0).sum())
+         for k, p in (("default", None), ("off", ProposalConfig(rescue_cores=False)),
+                      ("on", ProposalConfig(rescue_cores=True)))}
+    assert n["default"] == n["off"] < n["on"], n
+
+
 def test_corrupt_and_mismatched_checkpoints(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x00garbage")
