@@ -134,6 +134,20 @@ def test_cli_train_errors(tmp_path, capsys):
     assert "--backbone" in capsys.readouterr().err
 
 
+def test_cli_train_rescue_proposals_flag(overfit, tmp_path):
+    import json
+
+    from pestloc.cli import main
+
+    _, root, _ = overfit
+    for flag, want in (("--rescue-proposals", True), ("--no-rescue-proposals", False)):
+        out = tmp_path / flag
+        assert main(["train", str(root / "data"), "--out", str(out), "--val", str(root / "data"), "--max-iters", "1",
+                     "--batch-size", "1", "--threads", "2", "--no-progress", flag]) == 0
+        start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+        assert start["train"]["rescue_proposals"] is want
+
+
 def test_lite_model_is_small():
     n = sum(p.numel() for p in build_model(ModelConfig()).parameters())
     assert n * 4 < 30e6
