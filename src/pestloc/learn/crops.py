@@ -105,11 +105,12 @@ def propose(image: NDArray[np.uint8], config: ProposalConfig = ProposalConfig())
     amin = cfg.min_area_mm2 * (f / z1 * ds) ** 2
     lmin = cfg.min_length_mm * f / z1 * ds
     sized = [i for i in range(1, n) if st[i, cv2.CC_STAT_AREA] >= amin and max(st[i, 2], st[i, 3]) >= lmin]
-    keep = [i for i in sized if peak[i] >= cfg.min_peak_share * st[i, cv2.CC_STAT_AREA]]
-    s = st[keep]
-    faint = [i for i in sized if peak[i] < cfg.min_peak_share * st[i, cv2.CC_STAT_AREA]
-             and st[i, cv2.CC_STAT_AREA] >= cfg.rescue_min_area_mm2 * (f / z1 * ds) ** 2]
-    if cfg.rescue_cores and faint:
+    peaked = {i: peak[i] >= cfg.min_peak_share * st[i, cv2.CC_STAT_AREA] for i in sized}
+    s = st[[i for i in sized if peaked[i]]]
+    faint = ([i for i in sized if not peaked[i]
+              and st[i, cv2.CC_STAT_AREA] >= cfg.rescue_min_area_mm2 * (f / z1 * ds) ** 2]
+             if cfg.rescue_cores else [])
+    if faint:
         # A larva lying half over soil or in a leaf edge's shadow joins the faint region around it,
         # whose clearly dark share is then far below the floor; its own core still stands out.
         in_faint = np.zeros(n, bool)
