@@ -30,7 +30,8 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 ORDER = ("thinning", "matching", "synth", "segmentation")  # known scripts first, then the others
 QUICK_ARGS = {"thinning": ["--n", "10", "--repeat", "3"], "matching": ["--targets", "8", "--repeats", "1"],
-              "synth": ["--pairs", "1"], "segmentation": ["--seeds", "1000", "1010", "--empty", "10", "--colour", "5"]}
+              "synth": ["--pairs", "1"], "segmentation": ["--seeds", "1000", "1010", "--empty", "10", "--colour", "5"],
+              "training": ["--scenes", "2", "--iters", "4", "--rounds", "1"]}
 FULL_ARGS = {"segmentation": ["--stereo", "--maskrcnn", "shipped", "--ap"]}   # the README's segmentation table
 
 

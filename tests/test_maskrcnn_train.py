@@ -206,3 +206,58 @@ def test_shipped_model_torch_and_onnx_agree(default_scenes):
     r = compare_torch_onnx(SHIPPED_CKPT, DEFAULT_MODEL, [s.left for s in default_scenes])
     assert r["torch_detections"] >= 20 and r["torch_detections"] == r["onnx_detections"], r
     assert r["min_iou"] >= 0.99, r
+
+
+def test_separable_roi_align_gives_torchvisions_step_and_deterministic_training(overfit, tmp_path):
+    # One training step from the same weights and crops: the losses and the gradients of the separable
+    # RoIAlign (the default in training) are torchvision's up to float rounding.
+    from pestloc.learn.roi_pool import set_separable
+    from pestloc.learn.train import CropSampler
+
+    ds, _, _ = overfit
+    sampler = CropSampler(ds, ModelConfig())
+    rng = np.random.default_rng(0)
+    batch = [sampler.crop(k % len(sampler), rng) for k in range(2)]
+    torch.manual_seed(0)
+    init = build_model(ModelConfig()).state_dict()
+    out = {}
+    for on in (False, True):
+        torch.manual_seed(1)
+        model = build_model(ModelConfig())
+        model.load_state_dict(init)
+        model.train()
+        set_separable(model, on)
+        losses = model([b[0] for b in batch], [b[1] for b in batch])
+        sum(losses.values()).backward()
+        out[on] = ({k: float(v) for k, v in losses.items()},
+                   {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    assert out[True][0].keys() == out[False][0].keys()
+    for k, v in out[False][0].items():
+        assert out[True][0][k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
+    mask_head = [n for n in out[False][1] if n.startswith("roi_heads.mask_head")]
+    backbone = [n for n in out[False][1] if n.startswith("backbone")]
+    assert mask_head and backbone
+    for n in mask_head + backbone:                    # gradients that flowed through the poolers
+        a, b = out[False][1][n], out[True][1][n]
+        assert float((a - b).norm()) <= 1e-3 * float(a.norm()) + 1e-9, n
+    # Training stays deterministic with it: the same seed and threads give the same weights.
+    weights = []
+    for r in range(2):
+        cfg = TrainConfig(batch_size=2, optimizer="adamw", lr=2e-3, max_iters=3, threads=2, seed=0)
+        train(ds, None, tmp_path / str(r), train_cfg=cfg, progress=False, log=lambda s: None)
+        weights.append(load_checkpoint(tmp_path / str(r) / "last.pt")[2]["state_dict"])
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_cli_train_roi_align_flag(overfit, tmp_path):
+    import json
+
+    from pestloc.cli import main
+
+    _, root, _ = overfit
+    for flag, want in (("--torchvision-roi-align", False), ("--separable-roi-align", True)):
+        out = tmp_path / flag
+        assert main(["train", str(root / "data"), "--out", str(out), "--val", str(root / "data"), "--max-iters", "1",
+                     "--batch-size", "1", "--threads", "2", "--no-progress", flag]) == 0
+        start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+        assert start["train"]["separable_roi_align"] is want

@@ -58,6 +58,9 @@ def train(
                                           help="Also sample crops around the dark cores of big faint regions "
                                                "(soil, leaf-edge shadows), as inference proposes; off: the "
                                                "shipped model's sampling."),
+    separable_roi_align: bool = typer.Option(True, "--separable-roi-align/--torchvision-roi-align",
+                                             help="RoIAlign in training as matrix products (same values, "
+                                                  "a faster backward pass on a CPU) or torchvision's kernel."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the crop-based Mask R-CNN; validation mask AP after every epoch."""
@@ -86,7 +89,7 @@ def train(
     tl = trainable_layers if trainable_layers is not None else (3 if weights is not None else 5)
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, optimizer=optimizer, lr=lr, momentum=momentum,
                       seed=seed, threads=threads, max_iters=max_iters, val_images=val_images,
-                      rescue_proposals=rescue_proposals)
+                      rescue_proposals=rescue_proposals, separable_roi_align=separable_roi_align)
     typer.echo(f"training on {len(train_set)} images ({train_set.n_instances} larvae), "
                f"validating on {len(val_set)}; writing {out}")
     summary = run_training(train_set, val_set, out, model_cfg=model_cfg, train_cfg=cfg, weights=weights,

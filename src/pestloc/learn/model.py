@@ -35,8 +35,9 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
-from torchvision.ops import MultiScaleRoIAlign
 from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
+
+from .roi_pool import SeparableMultiScaleRoIAlign
 
 BACKBONES = ("lite", "resnet50")
 
@@ -157,8 +158,8 @@ def build_model(cfg: ModelConfig = ModelConfig(), *, trainable_backbone_layers: 
     if len(sizes) != n_maps:
         raise ValueError(f"`anchor_sizes` needs {n_maps} values (one per feature map), got {sizes}")
     anchors = AnchorGenerator(tuple((s,) for s in sizes), (tuple(cfg.aspect_ratios),) * n_maps)
-    box_pool = MultiScaleRoIAlign(levels, 7, 2)
-    mask_pool = MultiScaleRoIAlign(levels, cfg.mask_roi_px, 2)
+    box_pool = SeparableMultiScaleRoIAlign(levels, 7, 2)     # torchvision's pooling but in training
+    mask_pool = SeparableMultiScaleRoIAlign(levels, cfg.mask_roi_px, 2)
     lite = cfg.backbone == "lite"
     mask_ch = cfg.mask_head_channels
     return MaskRCNN(

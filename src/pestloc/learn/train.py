@@ -36,6 +36,7 @@ from .augment import AugmentConfig, augment
 from .crops import ProposalConfig, layout_crops, propose
 from .data import CocoDataset, boxes_from_masks
 from .model import ModelConfig, TorchRunner, build_model, checkpoint_dict, load_checkpoint
+from .roi_pool import set_separable
 
 OPTIMIZERS = ("sgd", "adamw")
 
@@ -59,6 +60,8 @@ class TrainConfig:
     augment: bool = True                 # off: crops as they are (overfitting checks)
     rescue_proposals: bool = False       # sample proposal crops with the core rescue of big faint regions
                                          # too, as inference proposes (off: the shipped model's sampling)
+    separable_roi_align: bool = True     # RoIAlign as matrix products in training (learn/roi_pool.py): same
+                                         # values, a faster backward; off: torchvision's CPU kernel
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -223,6 +226,7 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
     else:
         model = build_model(model_cfg, trainable_backbone_layers=trainable_backbone_layers)
         ck = None
+    set_separable(model, train_cfg.separable_roi_align)
     init = load_initial_weights(model, weights) if weights is not None and resume is None else None
     sampler = CropSampler(train_set, model_cfg, proposals=ProposalConfig(rescue_cores=train_cfg.rescue_proposals),
                           augment_cfg=None if train_cfg.augment else AugmentConfig.identity())
