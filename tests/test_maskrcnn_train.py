@@ -229,7 +229,7 @@ def test_separable_roi_align_gives_torchvisions_step_and_deterministic_training(
         set_separable(model, on)
         losses = model([b[0] for b in batch], [b[1] for b in batch])
         sum(losses.values()).backward()
-        out[on] = ({k: float(v) for k, v in losses.items()},
+        out[on] = ({k: float(v.detach()) for k, v in losses.items()},
                    {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
     assert out[True][0].keys() == out[False][0].keys()
     for k, v in out[False][0].items():
