@@ -119,7 +119,7 @@ def main() -> None:
         set_separable(model, on)
         ls = model([b[0] for b in batches[0]], [b[1] for b in batches[0]])
         sum(ls.values()).backward()
-        losses[on] = {k: float(v) for k, v in ls.items()}
+        losses[on] = {k: float(v.detach()) for k, v in ls.items()}
         grads[on] = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
     rel = max(float((grads[False][n] - grads[True][n]).norm() / (grads[False][n].norm() + 1e-12))
               for n in grads[False])
