@@ -5,9 +5,9 @@ full resolution from the training images, half of them centred on a
 ground-truth larva (jittered by up to a quarter crop) and half on the dark
 proposals that inference will also crop around (`pestloc.learn.crops`; without
 the core rescue of big faint regions, which came after the shipped model, so
-that its recipe gives the same weights), so the network sees the shadows,
-veins, frass and holes it must reject. Each crop is
-cut 1.5 times larger, augmented (`pestloc.learn.augment`: rotation, scale,
+that its recipe, with ``--torchvision-roi-align``, gives the same weights), so
+the network sees the shadows, veins, frass and holes it must reject. Each crop
+is cut 1.5 times larger, augmented (`pestloc.learn.augment`: rotation, scale,
 flips, brightness, contrast, noise) and centre-cropped, so rotations leave no
 empty corners. An instance counts in a crop when at least 30 % of it (and 30
 pixels) is inside.
@@ -81,7 +81,8 @@ class CropSampler:
         self.augment_cfg = augment_cfg or AugmentConfig()
         self.images, self.masks, centres, kinds = [], [], [], []
         # Without the proposals' core rescue unless asked (`TrainConfig.rescue_proposals`): the shipped
-        # model was sampled before it existed, and its recipe gives the same weights bit for bit.
+        # model was sampled before it existed, and its recipe (with torchvision's RoIAlign) gives the
+        # same weights bit for bit on the same kind of CPU.
         # Inference, and so the validation after each epoch, proposes with it (docs/maskrcnn.md).
         prop = proposals or ProposalConfig(rescue_cores=False)
         for i, s in enumerate(dataset.samples):
