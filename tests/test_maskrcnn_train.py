@@ -240,13 +240,16 @@ def test_separable_roi_align_gives_torchvisions_step_and_deterministic_training(
     for n in mask_head + backbone:                    # gradients that flowed through the poolers
         a, b = out[False][1][n], out[True][1][n]
         assert float((a - b).norm()) <= 1e-3 * float(a.norm()) + 1e-9, n
-    # Training stays deterministic with it: the same seed and threads give the same weights.
-    weights = []
-    for r in range(2):
-        cfg = TrainConfig(batch_size=2, optimizer="adamw", lr=2e-3, max_iters=3, threads=2, seed=0)
-        train(ds, None, tmp_path / str(r), train_cfg=cfg, progress=False, log=lambda s: None)
-        weights.append(load_checkpoint(tmp_path / str(r) / "last.pt")[2]["state_dict"])
-    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    # Training stays deterministic with either kernel: the same seed and threads give the same weights.
+    for separable in (True, False):
+        weights = []
+        for r in range(2):
+            cfg = TrainConfig(batch_size=2, optimizer="adamw", lr=2e-3, max_iters=3, threads=2, seed=0,
+                              separable_roi_align=separable)
+            out_dir = tmp_path / f"{separable}-{r}"
+            train(ds, None, out_dir, train_cfg=cfg, progress=False, log=lambda s: None)
+            weights.append(load_checkpoint(out_dir / "last.pt")[2]["state_dict"])
+        assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0]), separable
 
 
 def test_cli_train_roi_align_flag(overfit, tmp_path):
