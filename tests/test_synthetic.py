@@ -243,6 +243,27 @@ def test_bad_arguments():
         write_dataset("/tmp/never", n_scenes=-2, progress=False)
 
 
+def test_cli_synth_set_changes_the_preset(tmp_path):
+    """`--set KEY=VALUE` overrides one scene setting: every larva overlapping, none in an empty scene."""
+    from pestloc.commands.synth import _parse_settings
+
+    out = tmp_path / "crowd"
+    rc = main(["synth", "--out", str(out), "--scenes", "2", "--seed", "4", "--roi", *map(str, SMALL_ROI),
+               "--left-only", "--set", "p_overlap=1", "--set", "p_empty=0", "--set", "max_larvae=4",
+               "--no-progress"])
+    assert rc == 0
+    flags = [lv["flags"] for k in (0, 1) for lv in json.loads((out / f"scene_00{k}/gt.json").read_text())["larvae"]]
+    assert len(flags) >= 2 and all("overlapping" in f for f in flags), flags
+    rc = main(["synth", "--out", str(tmp_path / "plain"), "--scenes", "2", "--seed", "4", "--roi",
+               *map(str, SMALL_ROI), "--left-only", "--no-progress"])
+    plain = [lv["flags"] for k in (0, 1)
+             for lv in json.loads((tmp_path / f"plain/scene_00{k}/gt.json").read_text())["larvae"]]
+    assert rc == 0 and sum("overlapping" in f for f in plain) < len(flags), plain
+    got = _parse_settings(["body_width_mm=2,4", "shadows=false", "n_frass=0", "jpeg_quality=90"], PRESETS["default"])
+    assert got == {"body_width_mm": (2.0, 4.0), "shadows": False, "n_frass": 0.0, "jpeg_quality": 90}
+    assert isinstance(got["jpeg_quality"], int) and isinstance(got["n_frass"], float)
+
+
 def test_cli_synth(tmp_path, capsys):
     out = tmp_path / "cli"
     rc = main(["synth", "--out", str(out), "--scenes", "2", "--seed", "4", "--difficulty", "hard",
@@ -256,7 +277,10 @@ def test_cli_synth(tmp_path, capsys):
     for argv, word in [(["--scenes", "-1"], "scenes"), (["--chessboards", "-3"], "chessboards"),
                        (["--depth-range-mm", "-100", "50"], "depth"), (["--difficulty", "medium"], "difficulty"),
                        (["--roi", "0", "0", "0", "10"], "roi"), (["--baseline-mm", "-5"], "rig"),
-                       (["--board", "9by6"], "board")]:
+                       (["--board", "9by6"], "board"), (["--set", "p_overlap"], "KEY=VALUE"),
+                       (["--set", "foo=1"], "foo"), (["--set", "max_larvae=2.5"], "integer"),
+                       (["--set", "body_width_mm=3"], "LOW,HIGH"), (["--set", "shadows=maybe"], "true or false"),
+                       (["--set", "p_overlap=1.5"], "p_overlap")]:
         capsys.readouterr()
         rc = main(["synth", "--out", str(tmp_path / "bad"), "--no-progress", *argv])
         err = capsys.readouterr().err.strip()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import typer
@@ -25,6 +25,40 @@ def _parse_board(board: str) -> tuple[int, int]:
     return w, h
 
 
+def _parse_settings(items: list[str], cfg) -> dict:
+    """``KEY=VALUE`` strings as `SceneConfig` field overrides, typed like the preset's own values.
+
+    A pair field takes two comma-separated numbers (``body_width_mm=2,4``);
+    a flag takes true/false/1/0.
+    """
+    types = {f.name: type(getattr(cfg, f.name)) for f in fields(cfg) if f.name != "name"}
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key, text = key.strip(), text.strip()
+        if not sep or not key or not text:
+            raise InputError(f"--set takes KEY=VALUE, got {item!r}")
+        if key not in types:
+            raise InputError(f"--set: no scene setting {key!r}; one of: {', '.join(sorted(types))}")
+        kind = types[key]
+        try:
+            if kind is tuple:
+                value = tuple(float(v) for v in text.split(","))
+                if len(value) != len(getattr(cfg, key)):
+                    raise ValueError
+            elif kind is bool:
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                value = text.lower() in ("true", "1")
+            else:
+                value = kind(text)
+        except ValueError:
+            want = {tuple: "two numbers LOW,HIGH", bool: "true or false", int: "an integer"}.get(kind, "a number")
+            raise InputError(f"--set {key}: expected {want}, got {text!r}") from None
+        out[key] = value
+    return out
+
+
 def synth(
     out: Path = typer.Option(..., "--out", help="Output folder (created)."),
     scenes: int = typer.Option(10, "--scenes", help="Number of stereo scenes."),
@@ -45,6 +79,9 @@ def synth(
     markers: int = typer.Option(0, "--markers", help="Bright disc markers per scene (geometry checks)."),
     jpeg: int = typer.Option(None, "--jpeg", help="JPEG round-trip quality (0 = off)."),
     left_only: bool = typer.Option(False, "--left-only", help="Render only the left view (segmenter training data)."),
+    settings: list[str] = typer.Option(None, "--set", metavar="KEY=VALUE",
+                                       help="Change one setting of the preset (repeatable), e.g. "
+                                            "p_overlap=0.5 or body_width_mm=2,4 (docs/synthetic.md)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Render seeded synthetic NIR stereo scenes (images, instance maps, calib.json, gt.json, COCO)."""
@@ -70,6 +107,7 @@ def synth(
         overrides["depth_range_mm"] = tuple(depth_range_mm)
     if jpeg is not None:
         overrides["jpeg_quality"] = jpeg
+    overrides.update(_parse_settings(settings or [], PRESETS[difficulty]))
     try:
         cfg = replace(PRESETS[difficulty], **overrides)
     except ValueError as e:
