@@ -1,0 +1,102 @@
+"""docs/img/maskrcnn_misses.png: larvae the shipped `maskrcnn` model misses, drawn over the image.
+
+Run: ``.venv/bin/python benchmarks/figure_maskrcnn_misses.py [--model shipped|MODEL.onnx]
+[--cache /tmp/segcache] [--out docs/img/maskrcnn_misses.png] [SEED:LARVA ...]``.
+
+Each row is one held-out generator scene (``default``, the 1536x1024 window
+of `bench_segmentation.py`), cut around one missed larva and magnified 2x:
+left the image; middle the true outlines (the missed larva in yellow, the
+others in green); right the segmenter's output (red, with its score) and the
+detections below its operating threshold (magenta). The default rows
+(`benchmarks/diagnose_maskrcnn.py` lists every miss): two crossing larvae
+under one mask; a thin larva crossing a thick one, with no detection; two
+larvae end to end under one mask.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from bench_segmentation import _load_or_make
+
+ROI = (768, 512, 1536, 1024)
+DEFAULT_ROWS = ("1065:2", "1018:4", "1074:1")
+HALF = 80          # half side of the cut, image pixels
+ZOOM = 2
+
+
+def _outline(img, mask, colour) -> None:
+    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, cs, -1, colour, 1)
+
+
+def _full(inst, shape_hw) -> np.ndarray:
+    m = np.zeros(shape_hw, bool)
+    x, y = inst.offset_xy
+    h, w = inst.mask.shape
+    m[y:y + h, x:x + w] = inst.mask
+    return m
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("rows", nargs="*", default=list(DEFAULT_ROWS), metavar="SEED:LARVA")
+    ap.add_argument("--model", default="shipped")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache"))
+    ap.add_argument("--out", type=Path, default=Path("docs/img/maskrcnn_misses.png"))
+    args = ap.parse_args()
+
+    from pestloc.segmentation.base import ScaleHint
+    from pestloc.segmentation.maskrcnn import MaskRcnnSegmenter
+    from pestloc.synthetic import PRESETS, default_calibration
+
+    cal = default_calibration(rng=0)
+    seg = MaskRcnnSegmenter(None if args.model == "shipped" else args.model,
+                            scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
+    seg.keep_ranked = True
+    rows = []
+    for item in args.rows:
+        seed, larva = (int(v) for v in item.split(":"))
+        sc = _load_or_make(args.cache, "test_default" if seed >= 1000 else "tune_default", PRESETS["default"],
+                           seed, ROI)
+        out = seg.segment(sc["left"])
+        low = seg.last_ranked[len(out):]
+        inst = sc["inst"]
+        if not (inst == larva).any():
+            raise SystemExit(f"seed {seed} has no visible larva {larva}")
+        ys, xs = np.nonzero(inst == larva)
+        cy, cx = int(ys.mean()), int(xs.mean())
+        H, W = inst.shape
+        y0, x0 = min(max(cy - HALF, 0), H - 2 * HALF), min(max(cx - HALF, 0), W - 2 * HALF)
+        big = lambda a: cv2.resize(a, None, fx=ZOOM, fy=ZOOM, interpolation=cv2.INTER_NEAREST)  # noqa: E731
+        grey = cv2.cvtColor(sc["left"][y0:y0 + 2 * HALF, x0:x0 + 2 * HALF], cv2.COLOR_GRAY2BGR)
+        panels = [big(grey), big(grey), big(grey)]
+        cut = (slice(y0, y0 + 2 * HALF), slice(x0, x0 + 2 * HALF))
+        for k in np.unique(inst[cut]):
+            if k:
+                _outline(panels[1], big((inst[cut] == k).astype(np.uint8)), (0, 255, 255) if k == larva
+                         else (0, 200, 0))
+        for dets, colour in ((low, (255, 0, 255)), (out, (0, 0, 255))):
+            for d in dets:
+                m = _full(d, inst.shape)[cut]
+                if not m.any():
+                    continue
+                _outline(panels[2], big(m.astype(np.uint8)), colour)
+                yy, xx = np.nonzero(m)
+                cv2.putText(panels[2], f"{d.score:.2f}", (int(xx.min()) * ZOOM, max(int(yy.min()) * ZOOM - 4, 12)),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+        row = np.hstack([np.pad(p, ((2, 2), (2, 2), (0, 0)), constant_values=255) for p in panels])
+        cv2.putText(row, f"seed {seed}, larva {larva}", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1,
+                    cv2.LINE_AA)
+        rows.append(row)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(args.out), np.vstack(rows), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
