@@ -1,6 +1,6 @@
 """Why the `maskrcnn` segmenter misses larvae: one row per missed gt larva, then tables by cause and flag.
 
-Run: ``.venv/bin/python benchmarks/diagnose_maskrcnn.py [--model shipped|MODEL.onnx] [--set default]
+Run: ``.venv/bin/python benchmarks/diagnose_maskrcnn.py [--model shipped|MODEL.onnx] [--difficulty default]
 [--seeds 1000 1110] [--cache /tmp/segcache]`` (the scenes of bench_segmentation.py, read from /
 written to the same cache). Report on seeds 1000+, the held-out set.
 
@@ -9,9 +9,9 @@ best mask IoU with the segmenter's output (its operating threshold
 applied) and with every scored detection down to the network's floor
 (`MaskRcnnSegmenter.keep_ranked`):
 
-- ``found``: an output instance has IoU >= 0.5 (greedy best IoU, not
-  one to one: a mask over two larvae counts for neither, since its IoU
-  with each is low);
+- ``found``: an output instance has IoU >= 0.5 (best IoU per larva, not
+  one to one; a mask over two larvae counts at most for the one it mostly
+  covers);
 - ``low score``: only a detection below the operating threshold has
   IoU >= 0.5;
 - ``poor mask (IoU 0.3-0.5)`` / ``poor mask (IoU < 0.3)``: the best
@@ -20,7 +20,10 @@ applied) and with every scored detection down to the network's floor
 - ``nothing``: no detection overlaps it.
 
 Output instances with IoU < 0.5 with every larva are counted as false
-positives, split by whether they overlap a larva at all.
+positives, split by whether they overlap a larva at all (a second
+detection of a found larva is not counted, unlike in
+`pestloc.evaluation.evaluate`). The flag table gives the share found and
+the other causes as counts.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -63,12 +67,13 @@ def _best(gm: np.ndarray, masks: list[tuple[np.ndarray, float]]) -> tuple[float,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="shipped", help="an exported .onnx, or 'shipped'")
-    ap.add_argument("--set", dest="dname", default="default", choices=("default", "hard"))
+    ap.add_argument("--difficulty", dest="dname", default="default", choices=("default", "hard"))
     ap.add_argument("--seeds", type=int, nargs=2, default=(1000, 1110))
     ap.add_argument("--roi", type=int, nargs=4, default=(768, 512, 1536, 1024))
     ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache"))
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    cv2.setNumThreads(args.threads)
 
     from pestloc.segmentation.base import ScaleHint
     from pestloc.segmentation.maskrcnn import MaskRcnnSegmenter

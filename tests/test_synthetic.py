@@ -233,6 +233,12 @@ def test_bad_arguments():
         SceneConfig(depth_range_mm=(-50.0, 300.0))
     with pytest.raises(ValueError, match="p_curled"):
         SceneConfig(p_curled=1.5)
+    for bad, word in [({"leaf_albedo": float("nan")}, "finite"), ({"body_length_mm": (15.0, float("inf"))}, "finite"),
+                      ({"ambient": -5.0}, "ambient"), ({"specular_leaf": 2.0}, "specular_leaf"),
+                      ({"max_larvae": 51}, "max_larvae"), ({"n_shadows": 1e6}, "n_shadows"),
+                      ({"light_softness_deg": -1.0}, "light_softness_deg")]:
+        with pytest.raises(ValueError, match=word):
+            SceneConfig(**bad)
     with pytest.raises(ValueError, match="roi"):
         make_scene(PRESETS["easy"], roi=(3000, 0, 640, 480))
     with pytest.raises(ValueError, match="n_larvae"):
@@ -244,21 +250,24 @@ def test_bad_arguments():
 
 
 def test_cli_synth_set_changes_the_preset(tmp_path):
-    """`--set KEY=VALUE` overrides one scene setting: every larva overlapping, none in an empty scene."""
+    """`--set KEY=VALUE` overrides scene settings: every larva overlapping, at most 4 per scene."""
     from pestloc.commands.synth import _parse_settings
 
     out = tmp_path / "crowd"
-    rc = main(["synth", "--out", str(out), "--scenes", "2", "--seed", "4", "--roi", *map(str, SMALL_ROI),
+    rc = main(["synth", "--out", str(out), "--scenes", "3", "--seed", "4", "--roi", *map(str, SMALL_ROI),
                "--left-only", "--set", "p_overlap=1", "--set", "p_empty=0", "--set", "max_larvae=4",
                "--no-progress"])
     assert rc == 0
-    flags = [lv["flags"] for k in (0, 1) for lv in json.loads((out / f"scene_00{k}/gt.json").read_text())["larvae"]]
+    scenes = [json.loads((out / f"scene_00{k}/gt.json").read_text())["larvae"] for k in range(3)]
+    assert all(len(lv) <= 4 for lv in scenes), [len(lv) for lv in scenes]
+    flags = [lv["flags"] for larvae in scenes if len(larvae) >= 2 for lv in larvae]   # one larva has no partner
     assert len(flags) >= 2 and all("overlapping" in f for f in flags), flags
-    rc = main(["synth", "--out", str(tmp_path / "plain"), "--scenes", "2", "--seed", "4", "--roi",
+    rc = main(["synth", "--out", str(tmp_path / "plain"), "--scenes", "3", "--seed", "4", "--roi",
                *map(str, SMALL_ROI), "--left-only", "--no-progress"])
-    plain = [lv["flags"] for k in (0, 1)
+    assert rc == 0
+    plain = [lv["flags"] for k in range(3)
              for lv in json.loads((tmp_path / f"plain/scene_00{k}/gt.json").read_text())["larvae"]]
-    assert rc == 0 and sum("overlapping" in f for f in plain) < len(flags), plain
+    assert not all("overlapping" in f for f in plain), plain
     got = _parse_settings(["body_width_mm=2,4", "shadows=false", "n_frass=0", "jpeg_quality=90"], PRESETS["default"])
     assert got == {"body_width_mm": (2.0, 4.0), "shadows": False, "n_frass": 0.0, "jpeg_quality": 90}
     assert isinstance(got["jpeg_quality"], int) and isinstance(got["n_frass"], float)
@@ -280,7 +289,11 @@ def test_cli_synth(tmp_path, capsys):
                        (["--board", "9by6"], "board"), (["--set", "p_overlap"], "KEY=VALUE"),
                        (["--set", "foo=1"], "foo"), (["--set", "max_larvae=2.5"], "integer"),
                        (["--set", "body_width_mm=3"], "LOW,HIGH"), (["--set", "shadows=maybe"], "true or false"),
-                       (["--set", "p_overlap=1.5"], "p_overlap")]:
+                       (["--set", "p_overlap=1.5"], "p_overlap"), (["--set", "leaf_albedo=nan"], "finite"),
+                       (["--set", "exposure=inf"], "finite"), (["--set", "ambient=-5"], "ambient"),
+                       (["--set", "max_larvae=100000"], "max_larvae"), (["--set", "depth_range_mm=400,inf"], "finite"),
+                       (["--set", "n_frass=1", "--set", "n_frass=2"], "twice"),
+                       (["--jpeg", "90", "--set", "jpeg_quality=50"], "--jpeg")]:
         capsys.readouterr()
         rc = main(["synth", "--out", str(tmp_path / "bad"), "--no-progress", *argv])
         err = capsys.readouterr().err.strip()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import typing
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -26,12 +28,14 @@ def _parse_board(board: str) -> tuple[int, int]:
 
 
 def _parse_settings(items: list[str], cfg) -> dict:
-    """``KEY=VALUE`` strings as `SceneConfig` field overrides, typed like the preset's own values.
+    """``KEY=VALUE`` strings as `SceneConfig` field overrides, typed as the dataclass declares them.
 
     A pair field takes two comma-separated numbers (``body_width_mm=2,4``);
-    a flag takes true/false/1/0.
+    a flag takes true/false/1/0. Numbers must be finite; a key given twice is
+    an error. Range checks are `SceneConfig`'s own.
     """
-    types = {f.name: type(getattr(cfg, f.name)) for f in fields(cfg) if f.name != "name"}
+    hints = typing.get_type_hints(type(cfg))
+    types = {f.name: hints[f.name] for f in fields(cfg) if f.name != "name"}
     out: dict = {}
     for item in items:
         key, sep, text = item.partition("=")
@@ -40,20 +44,27 @@ def _parse_settings(items: list[str], cfg) -> dict:
             raise InputError(f"--set takes KEY=VALUE, got {item!r}")
         if key not in types:
             raise InputError(f"--set: no scene setting {key!r}; one of: {', '.join(sorted(types))}")
-        kind = types[key]
+        if key in out:
+            raise InputError(f"--set {key} given twice")
+        kind = typing.get_origin(types[key]) or types[key]
         try:
             if kind is tuple:
                 value = tuple(float(v) for v in text.split(","))
-                if len(value) != len(getattr(cfg, key)):
+                if len(value) != len(getattr(cfg, key)) or not all(math.isfinite(v) for v in value):
                     raise ValueError
             elif kind is bool:
                 if text.lower() not in ("true", "false", "1", "0"):
                     raise ValueError
                 value = text.lower() in ("true", "1")
+            elif kind is int:
+                value = int(text)
             else:
-                value = kind(text)
+                value = float(text)
+                if not math.isfinite(value):
+                    raise ValueError
         except ValueError:
-            want = {tuple: "two numbers LOW,HIGH", bool: "true or false", int: "an integer"}.get(kind, "a number")
+            want = {tuple: "two finite numbers LOW,HIGH", bool: "true or false", int: "an integer"}.get(
+                kind, "a finite number")
             raise InputError(f"--set {key}: expected {want}, got {text!r}") from None
         out[key] = value
     return out
@@ -107,7 +118,15 @@ def synth(
         overrides["depth_range_mm"] = tuple(depth_range_mm)
     if jpeg is not None:
         overrides["jpeg_quality"] = jpeg
-    overrides.update(_parse_settings(settings or [], PRESETS[difficulty]))
+    extra = _parse_settings(settings or [], PRESETS[difficulty])
+    given = {"color": ("--color", color), "n_markers": ("--markers", markers != 0),
+             "depth_range_mm": ("--depth-range-mm", depth_range_mm is not None),
+             "jpeg_quality": ("--jpeg", jpeg is not None)}
+    for key in extra:
+        option, used = given.get(key, ("", False))
+        if used:
+            raise InputError(f"--set {key} and {option} both given: use one")
+    overrides.update(extra)
     try:
         cfg = replace(PRESETS[difficulty], **overrides)
     except ValueError as e:

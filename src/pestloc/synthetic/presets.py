@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class SceneConfig:
@@ -86,6 +88,18 @@ class SceneConfig:
                                                        "gain_jitter", "offset_jitter_dn", "holes_per_leaf",
                                                        "leaf_coverage", "exposure")) and v < 0:
                 raise ValueError(f"`{f.name}` must be >= 0, got {v}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not all(np.isfinite(x) for x in (v if isinstance(v, tuple) else (v,))
+                       if isinstance(x, (int, float)) and not isinstance(x, bool)):
+                raise ValueError(f"`{f.name}` must be finite, got {v}")
+            if f.name in ("leaf_albedo", "larva_albedo", "larva_texture", "leaf_texture", "ambient",
+                          "specular_larva", "specular_leaf") and not 0 <= v <= 1:
+                raise ValueError(f"`{f.name}` must be in [0, 1], got {v}")
+            if (f.name.startswith("n_") or f.name == "max_larvae") and v > 50:
+                raise ValueError(f"`{f.name}` must be at most 50, got {v}")
+        if not 0 <= self.light_softness_deg < 45:
+            raise ValueError(f"`light_softness_deg` must be in [0, 45), got {self.light_softness_deg}")
         if self.max_larvae < 0:
             raise ValueError(f"`max_larvae` must be >= 0, got {self.max_larvae}")
         if not 0 <= self.jpeg_quality <= 100:
