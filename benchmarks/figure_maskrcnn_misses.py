@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from bench_segmentation import _load_or_make
+from diagnose_maskrcnn import _full
 
 ROI = (768, 512, 1536, 1024)
 DEFAULT_ROWS = ("1065:2", "1018:4", "1074:1")
@@ -32,14 +33,6 @@ ZOOM = 2
 def _outline(img, mask, colour) -> None:
     cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cv2.drawContours(img, cs, -1, colour, 1)
-
-
-def _full(inst, shape_hw) -> np.ndarray:
-    m = np.zeros(shape_hw, bool)
-    x, y = inst.offset_xy
-    h, w = inst.mask.shape
-    m[y:y + h, x:x + w] = inst.mask
-    return m
 
 
 def main() -> None:

@@ -82,17 +82,15 @@ class SceneConfig:
             raise ValueError("`body_length_mm` must exceed `body_width_mm`")
         for f in fields(self):
             v = getattr(self, f.name)
+            if not all(np.isfinite(x) for x in (v if isinstance(v, tuple) else (v,))
+                       if isinstance(x, (int, float)) and not isinstance(x, bool)):
+                raise ValueError(f"`{f.name}` must be finite, got {v}")
             if f.name.startswith("p_") and not 0 <= v <= 1:
                 raise ValueError(f"`{f.name}` must be in [0, 1], got {v}")
             if (f.name.startswith("n_") or f.name in ("blur_px", "read_noise_dn", "shot_noise_dn", "vignetting",
                                                        "gain_jitter", "offset_jitter_dn", "holes_per_leaf",
                                                        "leaf_coverage", "exposure")) and v < 0:
                 raise ValueError(f"`{f.name}` must be >= 0, got {v}")
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not all(np.isfinite(x) for x in (v if isinstance(v, tuple) else (v,))
-                       if isinstance(x, (int, float)) and not isinstance(x, bool)):
-                raise ValueError(f"`{f.name}` must be finite, got {v}")
             if f.name in ("leaf_albedo", "larva_albedo", "larva_texture", "leaf_texture", "ambient",
                           "specular_larva", "specular_leaf") and not 0 <= v <= 1:
                 raise ValueError(f"`{f.name}` must be in [0, 1], got {v}")
