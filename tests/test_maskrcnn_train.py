@@ -264,3 +264,39 @@ def test_cli_train_roi_align_flag(overfit, tmp_path):
                      "--batch-size", "1", "--threads", "2", "--no-progress", flag]) == 0
         start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
         assert start["train"]["separable_roi_align"] is want
+
+
+def test_val_every_validates_less_and_leaves_the_weights_alone(overfit, tmp_path):
+    # validation reads the model only: the weights after 4 epochs do not depend on how often it ran
+    ds, _, _ = overfit
+    runs = {}
+    for every in (1, 3):
+        cfg = TrainConfig(epochs=4, batch_size=2, optimizer="adamw", lr=2e-3, threads=2, seed=0, val_every=every,
+                          copy_paste=0.5)
+        summary = train(ds, ds, tmp_path / str(every), train_cfg=cfg, progress=False, log=lambda s: None)
+        runs[every] = ([h["epoch"] for h in summary["history"] if "val" in h],
+                       load_checkpoint(tmp_path / str(every) / "last.pt")[2]["state_dict"])
+    assert runs[1][0] == [1, 2, 3, 4]
+    assert runs[3][0] == [3, 4]                      # every third epoch and the last
+    assert all(torch.equal(runs[1][1][k], runs[3][1][k]) for k in runs[1][1])
+    with pytest.raises(ValueError, match="val_every"):
+        TrainConfig(val_every=0)
+
+
+def test_cli_train_copy_paste_and_val_every_flags(overfit, tmp_path, capsys):
+    import json
+
+    from pestloc.cli import main
+
+    _, root, _ = overfit
+    out = tmp_path / "cp"
+    assert main(["train", str(root / "data"), "--out", str(out), "--val", str(root / "data"), "--max-iters", "1",
+                 "--batch-size", "1", "--threads", "2", "--no-progress", "--copy-paste", "0.5",
+                 "--val-every", "2"]) == 0
+    start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+    assert start["train"]["copy_paste"] == 0.5 and start["train"]["val_every"] == 2
+    assert start["paste_donors"] >= 1
+    capsys.readouterr()
+    for flag, value in (("--copy-paste", "1.5"), ("--copy-paste", "-0.1"), ("--val-every", "0")):
+        assert main(["train", str(root / "data"), "--out", str(tmp_path / "x"), flag, value]) == 2
+        assert flag in capsys.readouterr().err

@@ -54,6 +54,8 @@ def train(
     threads: int = typer.Option(0, "--threads", help="Torch threads (0: torch's default)."),
     max_iters: int = typer.Option(0, "--max-iters", help="Stop after this many iterations (0: no limit)."),
     val_images: int = typer.Option(0, "--val-images", help="Validate on at most this many images (0: all)."),
+    val_every: int = typer.Option(1, "--val-every", help="Validate after every N epochs and after the last "
+                                                          "(validation does not change the weights)."),
     rescue_proposals: bool = typer.Option(False, "--rescue-proposals/--no-rescue-proposals",
                                           help="Also sample crops around the dark cores of big faint regions "
                                                "(soil, leaf-edge shadows), as inference proposes; off: the "
@@ -61,6 +63,9 @@ def train(
     separable_roi_align: bool = typer.Option(True, "--separable-roi-align/--torchvision-roi-align",
                                              help="RoIAlign in training as matrix products (same values, "
                                                   "a faster backward pass on a CPU) or torchvision's kernel."),
+    copy_paste: float = typer.Option(0.0, "--copy-paste", help="Share of training crops that get 1-2 larvae "
+                                                                "of other images pasted in, mostly across a "
+                                                                "larva (0: none, as the shipped recipe)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the crop-based Mask R-CNN; validation mask AP after every epoch."""
@@ -74,8 +79,10 @@ def train(
         raise InputError(f"--backbone must be one of {list(BACKBONES)}, got {backbone!r}")
     if optimizer not in OPTIMIZERS:
         raise InputError(f"--optimizer must be one of {list(OPTIMIZERS)}, got {optimizer!r}")
-    if epochs < 1 or batch_size < 1 or not lr > 0:
-        raise InputError("--epochs and --batch-size must be >= 1 and --lr > 0")
+    if epochs < 1 or batch_size < 1 or val_every < 1 or not lr > 0:
+        raise InputError("--epochs, --batch-size and --val-every must be >= 1 and --lr > 0")
+    if not 0.0 <= copy_paste <= 1.0:
+        raise InputError(f"--copy-paste must be in [0, 1], got {copy_paste}")
     if trainable_layers is not None and not 0 <= trainable_layers <= 5:
         raise InputError(f"--trainable-layers must be in 0..5, got {trainable_layers}")
     ds = load_coco(coco_path(data))
@@ -89,7 +96,9 @@ def train(
     tl = trainable_layers if trainable_layers is not None else (3 if weights is not None else 5)
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, optimizer=optimizer, lr=lr, momentum=momentum,
                       seed=seed, threads=threads, max_iters=max_iters, val_images=val_images,
-                      rescue_proposals=rescue_proposals, separable_roi_align=separable_roi_align)
+                      val_every=val_every,
+                      rescue_proposals=rescue_proposals, separable_roi_align=separable_roi_align,
+                      copy_paste=copy_paste)
     typer.echo(f"training on {len(train_set)} images ({train_set.n_instances} larvae), "
                f"validating on {len(val_set)}; writing {out}")
     summary = run_training(train_set, val_set, out, model_cfg=model_cfg, train_cfg=cfg, weights=weights,

@@ -33,6 +33,7 @@ import torch
 
 from ..errors import InputError
 from .augment import AugmentConfig, augment
+from .copy_paste import Donor, PasteConfig, donors_from, paste_larvae
 from .crops import ProposalConfig, layout_crops, propose
 from .data import CocoDataset, boxes_from_masks
 from .model import ModelConfig, TorchRunner, build_model, checkpoint_dict, load_checkpoint
@@ -56,29 +57,38 @@ class TrainConfig:
     seed: int = 0
     threads: int = 0                     # torch threads (0: torch's default)
     val_images: int = 0                  # validate on at most this many images (0: all)
+    val_every: int = 1                   # validate after every this many epochs, and after the last
     max_iters: int = 0                   # stop early after this many iterations (0: no limit)
     augment: bool = True                 # off: crops as they are (overfitting checks)
     rescue_proposals: bool = False       # sample proposal crops with the core rescue of big faint regions
                                          # too, as inference proposes (off: the shipped model's sampling)
     separable_roi_align: bool = True     # RoIAlign as matrix products in training (learn/roi_pool.py): same
                                          # values, a faster backward; off: torchvision's CPU kernel
+    copy_paste: float = 0.0              # share of crops that get larvae pasted in (learn/copy_paste.py);
+                                         # 0: none, and the crops of earlier recipes draw for draw
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"`optimizer` must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError("`epochs` and `batch_size` must be >= 1")
+        if self.epochs < 1 or self.batch_size < 1 or self.val_every < 1:
+            raise ValueError("`epochs`, `batch_size` and `val_every` must be >= 1")
         if not self.lr > 0:
             raise ValueError(f"`lr` must be > 0, got {self.lr}")
+        if not (isinstance(self.copy_paste, (int, float)) and 0.0 <= self.copy_paste <= 1.0):
+            raise ValueError(f"`copy_paste` must be in [0, 1], got {self.copy_paste!r}")
 
 
 class CropSampler:
     """Crop centres of a dataset and augmented training crops around them."""
 
     def __init__(self, dataset: CocoDataset, model_cfg: ModelConfig, *, proposals: ProposalConfig | None = None,
-                 augment_cfg: AugmentConfig | None = None) -> None:
+                 augment_cfg: AugmentConfig | None = None, copy_paste: float = 0.0,
+                 paste_cfg: PasteConfig | None = None) -> None:
         self.cfg = model_cfg
         self.augment_cfg = augment_cfg or AugmentConfig()
+        self.copy_paste = float(copy_paste)
+        self.paste_cfg = paste_cfg or PasteConfig()
+        self.donors: list[Donor] = []
         self.images, self.masks, centres, kinds = [], [], [], []
         # Without the proposals' core rescue unless asked (`TrainConfig.rescue_proposals`): the shipped
         # model was sampled before it existed, and its recipe (with torchvision's RoIAlign) gives the
@@ -91,6 +101,8 @@ class CropSampler:
             self.images.append(grey)      # inference sees grey too (copied into 3 channels if need be)
             m = s.masks()
             self.masks.append(m)
+            if self.copy_paste > 0:
+                self.donors.extend(donors_from(grey, m))
             for b in boxes_from_masks(m):
                 centres.append((i, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2))
                 kinds.append(1)
@@ -123,8 +135,11 @@ class CropSampler:
             patch = cv2.copyMakeBorder(patch, 0, ph, 0, pw, cv2.BORDER_REFLECT_101)
             m = np.pad(m, ((0, 0), (0, ph), (0, pw)))
         m = m[m.any(axis=(1, 2))]
-        patch, m = augment(patch, m, rng, self.augment_cfg)
         o = (B - S) // 2
+        if self.copy_paste > 0 and self.donors and rng.random() < self.copy_paste:
+            patch, m = paste_larvae(patch, m, self.donors, rng, self.paste_cfg, centre_box=(o, o, o + S, o + S))
+            m = m[m.any(axis=(1, 2))]
+        patch, m = augment(patch, m, rng, self.augment_cfg)
         area_big = m.sum(axis=(1, 2))
         patch, m = patch[o:o + S, o:o + S], m[:, o:o + S, o:o + S]
         area = m.sum(axis=(1, 2))
@@ -230,7 +245,8 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
     set_separable(model, train_cfg.separable_roi_align)
     init = load_initial_weights(model, weights) if weights is not None and resume is None else None
     sampler = CropSampler(train_set, model_cfg, proposals=ProposalConfig(rescue_cores=train_cfg.rescue_proposals),
-                          augment_cfg=None if train_cfg.augment else AugmentConfig.identity())
+                          augment_cfg=None if train_cfg.augment else AugmentConfig.identity(),
+                          copy_paste=train_cfg.copy_paste if train_cfg.augment else 0.0)
     per_epoch = int(math.ceil(len(sampler) / train_cfg.batch_size))
     total = per_epoch * train_cfg.epochs
     if train_cfg.max_iters:
@@ -245,6 +261,7 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
     log_path = out / "train_log.jsonl"
     meta = {"model": model_cfg.to_dict(), "train": asdict(train_cfg), "train_images": len(train_set),
             "val_images": 0 if val_set is None else len(val_set), "crop_centres": len(sampler),
+            "paste_donors": len(sampler.donors),
             "iterations": total, "initial_weights": None if weights is None else str(weights), "init": init,
             "torch": torch.__version__, "threads": torch.get_num_threads()}
     with log_path.open("a") as fh:
@@ -284,7 +301,7 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
             if it % per_epoch == 0 or it == total:
                 rec = {"event": "epoch", "epoch": epoch + 1, "iteration": it, "elapsed_s": time.perf_counter() - t_start,
                        "loss": sum(running.values())}
-                if val_set is not None and len(val_set):
+                if val_set is not None and len(val_set) and ((epoch + 1) % train_cfg.val_every == 0 or it == total):
                     model.eval()
                     rec["val"] = validate(model, model_cfg, val_set, max_images=train_cfg.val_images)
                     model.train()

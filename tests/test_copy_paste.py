@@ -1,0 +1,151 @@
+"""Copy-paste augmentation (`pestloc.learn.copy_paste`): donors, pasting, and the crop sampler's use of it."""
+
+import cv2
+import numpy as np
+import pytest
+
+from pestloc.learn.copy_paste import PasteConfig, donors_from, paste_larvae
+
+
+def _body(shape, centre, axes, angle):
+    m = np.zeros(shape, np.uint8)
+    cv2.ellipse(m, centre, axes, angle, 0, 360, 1, -1)
+    return m.astype(bool)
+
+
+def _leaf(shape, level, bodies, darkness=0.5, seed=0):
+    """A flat leaf at `level` with each body at `darkness` of it, a little noise."""
+    rng = np.random.default_rng(seed)
+    img = np.full(shape, float(level))
+    for m in bodies:
+        img[m] = level * darkness
+    img = cv2.GaussianBlur(img, (0, 0), 0.7) + rng.normal(0, 1.0, shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture()
+def donor_image():
+    shape = (200, 300)
+    lone = _body(shape, (70, 60), (40, 6), 30)
+    pair_a = _body(shape, (200, 120), (40, 6), 0)
+    pair_b = _body(shape, (200, 131), (40, 6), 10)       # within 3 px of pair_a: not a donor
+    edge = _body(shape, (295, 40), (30, 5), 90)           # cut by the image border: not a donor
+    masks = np.stack([lone, pair_a, pair_b, edge])
+    return _leaf(shape, 200, masks, darkness=0.4), masks
+
+
+def test_donors_are_isolated_whole_larvae(donor_image):
+    img, masks = donor_image
+    donors = donors_from(img, masks)
+    assert len(donors) == 1
+    d = donors[0]
+    assert d.mask.sum() == masks[0].sum()
+    assert abs(d.level - 200) < 3
+    assert abs(np.median(d.image[d.mask]) / d.level - 0.4) < 0.05
+
+
+def test_paste_keeps_relative_darkness_and_occludes_the_larva_below(donor_image):
+    img, masks = donor_image
+    donors = donors_from(img, masks)
+    shape = (256, 256)
+    below = _body(shape, (128, 128), (50, 8), 0)
+    dest = _leaf(shape, 100, [below], darkness=0.6, seed=1)
+    cfg = PasteConfig(max_pasted=1, p_cross=1.0, shadow=(0.0, 0.0))
+    out, m = paste_larvae(dest, below[None], donors, np.random.default_rng(5), cfg)
+    assert out.shape == dest.shape and out.dtype == np.uint8
+    assert m.shape == (2,) + shape
+    new = m[1]
+    assert new.sum() > 0.6 * donors[0].mask.sum()
+    # placed across the larva: some of its pixels are now the pasted one's, and the larva lost exactly those
+    assert (new & below).any()
+    assert np.array_equal(m[0], below & ~new)
+    # the pasted body is 0.4 of the leaf level where it landed (100), not of the donor's leaf (200)
+    inner = cv2.erode(new.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert abs(np.median(out[inner]) - 40) < 6
+    # outside the pasted body (no shadow asked for) nothing changed
+    far = cv2.dilate(new.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
+    assert np.abs(out[far].astype(int) - dest[far]).max() <= 1
+
+
+def test_paste_shadow_darkens_only_next_to_the_body(donor_image):
+    img, masks = donor_image
+    donors = donors_from(img, masks)
+    dest = np.full((256, 256), 150, np.uint8)
+    cfg = PasteConfig(max_pasted=1, p_cross=0.0, shadow=(0.3, 0.3), shadow_offset_px=(6.0, 6.0))
+    out, m = paste_larvae(dest, np.zeros((0, 256, 256), bool), donors, np.random.default_rng(2), cfg)
+    new = m[-1]
+    near = (cv2.dilate(new.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0) & ~new
+    far = cv2.dilate(new.astype(np.uint8), np.ones((41, 41), np.uint8)) == 0
+    assert out[near].min() < 150 * 0.85          # the shadow's core beside the body
+    assert (out[far] == 150).all()
+
+
+def test_paste_is_seeded_and_lands_where_asked(donor_image):
+    img, masks = donor_image
+    donors = donors_from(img, masks)
+    dest = np.full((384, 384), 160, np.uint8)
+    none = np.zeros((0, 384, 384), bool)
+    cfg = PasteConfig(max_pasted=3)
+    a = paste_larvae(dest, none, donors, np.random.default_rng(9), cfg, centre_box=(64, 64, 320, 320))
+    b = paste_larvae(dest, none, donors, np.random.default_rng(9), cfg, centre_box=(64, 64, 320, 320))
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert 1 <= len(a[1]) <= 3
+    one = PasteConfig(max_pasted=1)
+    for seed in range(20):
+        _, m = paste_larvae(dest, none, donors, np.random.default_rng(seed), one, centre_box=(150, 150, 151, 151))
+        assert len(m) == 1
+        ys, xs = np.nonzero(m[0])
+        assert abs((ys.min() + ys.max()) / 2 - 150) < 3 and abs((xs.min() + xs.max()) / 2 - 150) < 3
+
+
+def test_paste_without_donors_changes_nothing():
+    dest = np.full((64, 64), 100, np.uint8)
+    m = np.zeros((1, 64, 64), bool)
+    m[0, 10:20, 10:40] = True
+    out, mo = paste_larvae(dest, m, [], np.random.default_rng(0))
+    assert out is dest and mo is m
+
+
+@pytest.mark.parametrize("kwargs", [{"max_pasted": 0}, {"max_pasted": 1.5}, {"p_cross": 1.2},
+                                    {"scale": (0.0, 1.0)}, {"scale": (1.2, 1.0)}, {"shadow": (0.2, 1.5)},
+                                    {"shadow_offset_px": (-1.0, 2.0)}, {"shadow": "dark"}])
+def test_paste_config_validation(kwargs):
+    with pytest.raises(ValueError):
+        PasteConfig(**kwargs)
+
+
+def test_paste_input_validation(donor_image):
+    img, masks = donor_image
+    with pytest.raises(ValueError, match="image"):
+        donors_from(img.astype(np.float32), masks)
+    with pytest.raises(ValueError, match="masks"):
+        donors_from(img, masks[:, :10])
+    with pytest.raises(ValueError, match="masks"):
+        paste_larvae(img, masks[:, :, :5], [], np.random.default_rng(0))
+
+
+def test_sampler_pastes_only_when_asked(tmp_path):
+    pytest.importorskip("torch")    # installed by `make test`
+    from pestloc.learn.data import load_coco
+    from pestloc.learn.model import ModelConfig
+    from pestloc.learn.train import CropSampler, TrainConfig
+    from pestloc.synthetic import PRESETS
+    from pestloc.synthetic.dataset import write_dataset
+
+    write_dataset(tmp_path, n_scenes=2, seed=11, config=PRESETS["easy"], roi=(1000, 700, 768, 512),
+                  n_larvae=3, progress=False, right=False)
+    ds = load_coco(tmp_path / "coco_left.json")
+    plain = CropSampler(ds, ModelConfig())
+    off, on = (CropSampler(ds, ModelConfig(), copy_paste=p) for p in (0.0, 1.0))
+    assert not off.donors and on.donors
+    counts = {"plain": 0, "on": 0}
+    for k in range(len(plain)):
+        # copy_paste 0 draws exactly the crops of a sampler without it (earlier recipes stay reproducible)
+        ra, rb = np.random.default_rng(k), np.random.default_rng(k)
+        (xa, ta), (xb, tb) = plain.crop(k, ra), off.crop(k, rb)
+        assert np.array_equal(xa.numpy(), xb.numpy()) and np.array_equal(ta["masks"].numpy(), tb["masks"].numpy())
+        counts["plain"] += len(ta["masks"])
+        counts["on"] += len(on.crop(k, np.random.default_rng(k))[1]["masks"])
+    assert counts["on"] > counts["plain"] + len(plain) // 2, counts
+    with pytest.raises(ValueError, match="copy_paste"):
+        TrainConfig(copy_paste=1.5)
