@@ -138,14 +138,18 @@ def test_sampler_pastes_only_when_asked(tmp_path):
     plain = CropSampler(ds, ModelConfig())
     off, on = (CropSampler(ds, ModelConfig(), copy_paste=p) for p in (0.0, 1.0))
     assert not off.donors and on.donors
-    counts = {"plain": 0, "on": 0}
+    extra = 0
     for k in range(len(plain)):
         # copy_paste 0 draws exactly the crops of a sampler without it (earlier recipes stay reproducible)
-        ra, rb = np.random.default_rng(k), np.random.default_rng(k)
-        (xa, ta), (xb, tb) = plain.crop(k, ra), off.crop(k, rb)
+        (xa, ta), (xb, tb) = plain.crop(k, np.random.default_rng(k)), off.crop(k, np.random.default_rng(k))
         assert np.array_equal(xa.numpy(), xb.numpy()) and np.array_equal(ta["masks"].numpy(), tb["masks"].numpy())
-        counts["plain"] += len(ta["masks"])
-        counts["on"] += len(on.crop(k, np.random.default_rng(k))[1]["masks"])
-    assert counts["on"] > counts["plain"] + len(plain) // 2, counts
+        xc, tc = on.crop(k, np.random.default_rng(k))
+        if on.kinds[k] == 0:   # a crop around a proposal is never pasted into: it keeps teaching what is not a larva
+            assert np.array_equal(xa.numpy(), xc.numpy())
+        else:
+            extra += len(tc["masks"]) - len(ta["masks"])
+    n_larva_crops = int((on.kinds == 1).sum())
+    assert n_larva_crops >= 4 and (on.kinds == 0).any()
+    assert extra >= n_larva_crops // 2, (extra, n_larva_crops)
     with pytest.raises(ValueError, match="copy_paste"):
         TrainConfig(copy_paste=1.5)

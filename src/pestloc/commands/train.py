@@ -63,9 +63,9 @@ def train(
     separable_roi_align: bool = typer.Option(True, "--separable-roi-align/--torchvision-roi-align",
                                              help="RoIAlign in training as matrix products (same values, "
                                                   "a faster backward pass on a CPU) or torchvision's kernel."),
-    copy_paste: float = typer.Option(0.0, "--copy-paste", help="Share of training crops that get 1-2 larvae "
-                                                                "of other images pasted in, mostly across a "
-                                                                "larva (0: none, as the shipped recipe)."),
+    copy_paste: float = typer.Option(0.0, "--copy-paste", help="Share of the larva-centred training crops "
+                                                                "that get 1-2 larvae of other images pasted in, "
+                                                                "mostly across a larva (0: none)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the crop-based Mask R-CNN; validation mask AP after every epoch."""

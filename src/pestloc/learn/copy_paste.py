@@ -83,6 +83,16 @@ class Donor:
     level: float
 
 
+def _checked(image, masks) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    image = np.asarray(image)
+    masks = np.asarray(masks, bool)
+    if image.dtype != np.uint8 or image.ndim != 2:
+        raise ValueError(f"`image` must be (H, W) uint8 grey, got {image.dtype} {image.shape}")
+    if masks.ndim != 3 or masks.shape[1:] != image.shape:
+        raise ValueError(f"`masks` must have shape (n, {image.shape[0]}, {image.shape[1]}), got {masks.shape}")
+    return image, masks
+
+
 def _ring(mask: NDArray[np.bool_], inner: int, outer: int) -> NDArray[np.bool_]:
     m = mask.astype(np.uint8)
     big = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * outer + 1, 2 * outer + 1)))
@@ -98,12 +108,7 @@ def donors_from(image: NDArray[np.uint8], masks: NDArray[np.bool_], *, min_area:
     (plus `margin`) lies inside the image and which no other larva comes
     within 3 px of (so the patch shows one larva, not a pair).
     """
-    image = np.asarray(image)
-    masks = np.asarray(masks, bool)
-    if image.dtype != np.uint8 or image.ndim != 2:
-        raise ValueError(f"`image` must be (H, W) uint8 grey, got {image.dtype} {image.shape}")
-    if masks.ndim != 3 or masks.shape[1:] != image.shape:
-        raise ValueError(f"`masks` must have shape (n, {image.shape[0]}, {image.shape[1]}), got {masks.shape}")
+    image, masks = _checked(image, masks)
     H, W = image.shape
     out: list[Donor] = []
     union = masks.sum(axis=0) if len(masks) else np.zeros((H, W), np.int64)
@@ -178,12 +183,7 @@ def paste_larvae(image: NDArray[np.uint8], masks: NDArray[np.bool_], donors: lis
         The input instances, occluded, then one per pasted larva that lies
         in the image. An input instance may be left empty (drop those).
     """
-    image = np.asarray(image)
-    masks = np.asarray(masks, bool)
-    if image.dtype != np.uint8 or image.ndim != 2:
-        raise ValueError(f"`image` must be (H, W) uint8 grey, got {image.dtype} {image.shape}")
-    if masks.ndim != 3 or masks.shape[1:] != image.shape:
-        raise ValueError(f"`masks` must have shape (n, {image.shape[0]}, {image.shape[1]}), got {masks.shape}")
+    image, masks = _checked(image, masks)
     if not donors:
         return image, masks
     H, W = image.shape

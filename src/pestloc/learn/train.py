@@ -64,7 +64,7 @@ class TrainConfig:
                                          # too, as inference proposes (off: the shipped model's sampling)
     separable_roi_align: bool = True     # RoIAlign as matrix products in training (learn/roi_pool.py): same
                                          # values, a faster backward; off: torchvision's CPU kernel
-    copy_paste: float = 0.0              # share of crops that get larvae pasted in (learn/copy_paste.py);
+    copy_paste: float = 0.0              # share of larva-centred crops that get larvae pasted in (learn/copy_paste.py);
                                          # 0: none, and the crops of earlier recipes draw for draw
 
     def __post_init__(self) -> None:
@@ -136,7 +136,8 @@ class CropSampler:
             m = np.pad(m, ((0, 0), (0, ph), (0, pw)))
         m = m[m.any(axis=(1, 2))]
         o = (B - S) // 2
-        if self.copy_paste > 0 and self.donors and rng.random() < self.copy_paste:
+        # only crops centred on a larva: the crops around proposals keep teaching what is not one
+        if self.copy_paste > 0 and self.kinds[k] == 1 and self.donors and rng.random() < self.copy_paste:
             patch, m = paste_larvae(patch, m, self.donors, rng, self.paste_cfg, centre_box=(o, o, o + S, o + S))
             m = m[m.any(axis=(1, 2))]
         patch, m = augment(patch, m, rng, self.augment_cfg)
