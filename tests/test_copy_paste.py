@@ -74,9 +74,14 @@ def test_paste_shadow_darkens_only_next_to_the_body(donor_image):
     cfg = PasteConfig(max_pasted=1, p_cross=0.0, shadow=(0.3, 0.3), shadow_offset_px=(6.0, 6.0))
     out, m = paste_larvae(dest, np.zeros((0, 256, 256), bool), donors, np.random.default_rng(2), cfg)
     new = m[-1]
-    near = (cv2.dilate(new.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0) & ~new
+    # 3-7 px from the body, past its soft edge: 150 without a shadow, the shadow's core darker
+    near = (cv2.dilate(new.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0) & \
+           (cv2.dilate(new.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0)
     far = cv2.dilate(new.astype(np.uint8), np.ones((41, 41), np.uint8)) == 0
-    assert out[near].min() < 150 * 0.85          # the shadow's core beside the body
+    assert out[near].min() < 150 * 0.85
+    plain, _ = paste_larvae(dest, np.zeros((0, 256, 256), bool), donors, np.random.default_rng(2),
+                            PasteConfig(max_pasted=1, p_cross=0.0, shadow=(0.0, 0.0), shadow_offset_px=(6.0, 6.0)))
+    assert plain[near].min() >= 149
     assert (out[far] == 150).all()
 
 
@@ -92,10 +97,11 @@ def test_paste_is_seeded_and_lands_where_asked(donor_image):
     assert 1 <= len(a[1]) <= 3
     one = PasteConfig(max_pasted=1)
     for seed in range(20):
-        _, m = paste_larvae(dest, none, donors, np.random.default_rng(seed), one, centre_box=(150, 150, 151, 151))
+        # centre_box is (x0, y0, x1, y1): the centre lands at x 100, y 250
+        _, m = paste_larvae(dest, none, donors, np.random.default_rng(seed), one, centre_box=(100, 250, 101, 251))
         assert len(m) == 1
         ys, xs = np.nonzero(m[0])
-        assert abs((ys.min() + ys.max()) / 2 - 150) < 3 and abs((xs.min() + xs.max()) / 2 - 150) < 3
+        assert abs((ys.min() + ys.max()) / 2 - 250) < 3 and abs((xs.min() + xs.max()) / 2 - 100) < 3
 
 
 def test_paste_without_donors_changes_nothing():
@@ -106,7 +112,8 @@ def test_paste_without_donors_changes_nothing():
     assert out is dest and mo is m
 
 
-@pytest.mark.parametrize("kwargs", [{"max_pasted": 0}, {"max_pasted": 1.5}, {"p_cross": 1.2},
+@pytest.mark.parametrize("kwargs", [{"max_pasted": 0}, {"max_pasted": 1.5}, {"p_cross": 1.2}, {"p_cross": True},
+                                    {"scale": (1.0, 5.0)}, {"shadow_offset_px": (2.0, 80.0)},
                                     {"scale": (0.0, 1.0)}, {"scale": (1.2, 1.0)}, {"shadow": (0.2, 1.5)},
                                     {"shadow_offset_px": (-1.0, 2.0)}, {"shadow": "dark"}])
 def test_paste_config_validation(kwargs):
@@ -138,18 +145,33 @@ def test_sampler_pastes_only_when_asked(tmp_path):
     plain = CropSampler(ds, ModelConfig())
     off, on = (CropSampler(ds, ModelConfig(), copy_paste=p) for p in (0.0, 1.0))
     assert not off.donors and on.donors
+    nothing = CropSampler(ds, ModelConfig(), copy_paste=1.0)
+    nothing.donors = []
     extra = 0
+    ring = np.ones((9, 9), np.uint8)
     for k in range(len(plain)):
-        # copy_paste 0 draws exactly the crops of a sampler without it (earlier recipes stay reproducible)
-        (xa, ta), (xb, tb) = plain.crop(k, np.random.default_rng(k)), off.crop(k, np.random.default_rng(k))
-        assert np.array_equal(xa.numpy(), xb.numpy()) and np.array_equal(ta["masks"].numpy(), tb["masks"].numpy())
+        # explicit 0, and pasting without a donor, draw the crops of a sampler without copy-paste
+        xa, ta = plain.crop(k, np.random.default_rng(k))
+        for other in (off, nothing):
+            xb, tb = other.crop(k, np.random.default_rng(k))
+            assert np.array_equal(xa.numpy(), xb.numpy()) and np.array_equal(ta["masks"].numpy(), tb["masks"].numpy())
         xc, tc = on.crop(k, np.random.default_rng(k))
         if on.kinds[k] == 0:   # a crop around a proposal is never pasted into: it keeps teaching what is not a larva
             assert np.array_equal(xa.numpy(), xc.numpy())
-        else:
-            extra += len(tc["masks"]) - len(ta["masks"])
+            continue
+        extra += len(tc["masks"]) - len(ta["masks"])
+        img = xc[0].numpy()
+        for m in tc["masks"].numpy().astype(bool):   # through paste, augment and centre crop, masks stay on bodies
+            around = (cv2.dilate(m.astype(np.uint8), ring) > 0) & ~tc["masks"].numpy().any(axis=0)
+            if m.sum() >= 60 and around.sum() >= 60:
+                assert img[m].mean() < img[around].mean() - 0.03, k
     n_larva_crops = int((on.kinds == 1).sum())
     assert n_larva_crops >= 4 and (on.kinds == 0).any()
     assert extra >= n_larva_crops // 2, (extra, n_larva_crops)
+    for bad in ({"copy_paste": 1.5}, {"copy_paste": True}, {"copy_paste": 0.5, "augment": False}):
+        with pytest.raises(ValueError, match="copy_paste"):
+            TrainConfig(**bad)
+    with pytest.raises(ValueError, match="val_every"):
+        TrainConfig(val_every=1.5)
     with pytest.raises(ValueError, match="copy_paste"):
-        TrainConfig(copy_paste=1.5)
+        CropSampler(ds, ModelConfig(), copy_paste=-0.1)

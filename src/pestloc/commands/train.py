@@ -64,11 +64,11 @@ def train(
                                              help="RoIAlign in training as matrix products (same values, "
                                                   "a faster backward pass on a CPU) or torchvision's kernel."),
     copy_paste: float = typer.Option(0.0, "--copy-paste", help="Share of the larva-centred training crops "
-                                                                "that get 1-2 larvae of other images pasted in, "
+                                                                "that get 1-2 training larvae pasted in, "
                                                                 "mostly across a larva (0: none)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
-    """Train the crop-based Mask R-CNN; validation mask AP after every epoch."""
+    """Train the crop-based Mask R-CNN; validation mask AP after every epoch (or every --val-every)."""
     _need_torch()
     from ..learn.data import load_coco, split_by_source
     from ..learn.model import BACKBONES, ModelConfig

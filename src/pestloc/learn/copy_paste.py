@@ -34,13 +34,17 @@ class PasteConfig:
     max_pasted : int
         1 to `max_pasted` larvae are pasted into a crop.
     p_cross : float
-        Probability that a pasted larva is placed across a larva of the crop
-        (one of its mask pixels on one of the other's); otherwise it lands
-        anywhere near the crop's centre.
+        Probability that a pasted larva is placed across a larva of the image
+        (one of its mask pixels on one of the other's, which may lie in the
+        margin that a later centre crop cuts off); otherwise, and always when
+        the image holds no larva, its centre lands uniformly in `centre_box`.
     scale : (float, float)
         Size factor of the donor, drawn log-uniformly.
     shadow : (float, float)
-        Darkening of the cast shadow's core (0: none).
+        Factor k of the cast shadow: the image is multiplied by 1 - k times
+        the shifted, blurred alpha of the body (0: no shadow), so a thin
+        body's shadow darkens by less than k. Each paste draws its own
+        direction (the generator lights a scene from one).
     shadow_offset_px : (float, float)
         Length of the shadow's shift, pixels, in a random direction.
     """
@@ -59,18 +63,19 @@ class PasteConfig:
                     raise ValueError(f"`max_pasted` must be an integer in [1, 10], got {v!r}")
                 continue
             if f.name == "p_cross":
-                if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 <= v <= 1.0):
+                if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                        or not 0.0 <= v <= 1.0:
                     raise ValueError(f"`p_cross` must be in [0, 1], got {v!r}")
                 continue
             try:
                 lo, hi = (float(x) for x in v)
             except (TypeError, ValueError):
                 raise ValueError(f"`{f.name}` must be a pair (low, high), got {v!r}") from None
-            top = {"shadow": 1.0}.get(f.name, math.inf)
+            top = {"shadow": 1.0, "scale": 4.0, "shadow_offset_px": 50.0}[f.name]
             bottom_ok = lo > 0 if f.name == "scale" else lo >= 0
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi <= top and bottom_ok):
-                raise ValueError(f"`{f.name}` must be a finite pair with {'0 <' if f.name == 'scale' else '0 <='} "
-                                 f"low <= high{' <= 1' if top == 1.0 else ''}, got {v!r}")
+                raise ValueError(f"`{f.name}` must be a pair with {'0 <' if f.name == 'scale' else '0 <='} "
+                                 f"low <= high <= {top:g}, got {v!r}")
             object.__setattr__(self, f.name, (lo, hi))
 
 
@@ -106,7 +111,9 @@ def donors_from(image: NDArray[np.uint8], masks: NDArray[np.bool_], *, min_area:
 
     A donor is a single connected mask of at least `min_area` pixels whose box
     (plus `margin`) lies inside the image and which no other larva comes
-    within 3 px of (so the patch shows one larva, not a pair).
+    within 3 px of (so the patch shows one larva, not a pair), with at least
+    20 leaf pixels 3-8 px around it whose median (the donor's leaf level) is
+    at least 10 DN.
     """
     image, masks = _checked(image, masks)
     H, W = image.shape

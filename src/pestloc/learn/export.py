@@ -68,7 +68,8 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, opset: int = 17, inf
                           dynamic_axes={"image": {2: "height", 3: "width"}, "boxes": {0: "n"},
                                         "scores": {0: "n"}, "masks": {0: "n"}})
     m = onnx.load(str(out))
-    last_val = (ck.get("history") or [{}])[-1].get("val") or {}
+    # the latest validated epoch (with `--val-every`, an interrupted run may end on one without)
+    last_val = next((h["val"] for h in reversed(ck.get("history") or []) if h.get("val")), {})
     summary = {"iteration": ck.get("iteration"), "best_ap50": ck.get("best_ap50"),
                "score_threshold": last_val.get("score_threshold"),
                "train": ck.get("train"), "history": ck.get("history", [])[-1:], **(info or {})}

@@ -1,9 +1,10 @@
 """Training a pestloc Mask R-CNN on crops (``pestloc train``); needs the ``torch`` extra.
 
 The model trains on fixed-size crops (``ModelConfig.crop_px``, 256 px) cut at
-full resolution from the training images, half of them centred on a
-ground-truth larva (jittered by up to a quarter crop) and half on the dark
-proposals that inference will also crop around (`pestloc.learn.crops`; without
+full resolution from the training images, one centred on each
+ground-truth larva (jittered by up to a quarter crop) and the others (most of
+them: 2350 of 2727 in the shipped recipe) on the dark proposals that inference
+will also crop around (`pestloc.learn.crops`; without
 the core rescue of big faint regions, which came after the shipped model, so
 that its recipe, with ``--torchvision-roi-align``, gives the same weights), so
 the network sees the shadows, veins, frass and holes it must reject. Each crop
@@ -12,11 +13,15 @@ flips, brightness, contrast, noise) and centre-cropped, so rotations leave no
 empty corners. An instance counts in a crop when at least 30 % of it (and 30
 pixels) is inside.
 
+With ``copy_paste`` the larva-centred crops also get larvae pasted in
+(`pestloc.learn.copy_paste`), before the augmentation.
+
 One *epoch* visits every crop centre of the training set once. After each
-epoch the whole inference path (`MaskRcnnSegmenter` with the torch model) runs
-on the validation images and COCO mask AP is computed with pycocotools; the
-checkpoint with the best AP50 is kept as ``best.pt`` beside ``last.pt`` and
-the log ``train_log.jsonl``.
+epoch (every ``val_every`` epochs, and the last) the whole inference path
+(`MaskRcnnSegmenter` with the torch model) runs on the validation images and
+COCO mask AP is computed with pycocotools; the validated checkpoint with the
+best AP50 is kept as ``best.pt`` beside ``last.pt`` and the log
+``train_log.jsonl``.
 """
 
 from __future__ import annotations
@@ -70,12 +75,20 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"`optimizer` must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if self.epochs < 1 or self.batch_size < 1 or self.val_every < 1:
-            raise ValueError("`epochs`, `batch_size` and `val_every` must be >= 1")
+        for name in ("epochs", "batch_size", "val_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
         if not self.lr > 0:
             raise ValueError(f"`lr` must be > 0, got {self.lr}")
-        if not (isinstance(self.copy_paste, (int, float)) and 0.0 <= self.copy_paste <= 1.0):
-            raise ValueError(f"`copy_paste` must be in [0, 1], got {self.copy_paste!r}")
+        _check_share("copy_paste", self.copy_paste)
+        if self.copy_paste > 0 and not self.augment:
+            raise ValueError("`copy_paste` is an augmentation: it needs `augment` on")
+
+
+def _check_share(name: str, v) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not 0.0 <= v <= 1.0:
+        raise ValueError(f"`{name}` must be a number in [0, 1], got {v!r}")
 
 
 class CropSampler:
@@ -86,6 +99,7 @@ class CropSampler:
                  paste_cfg: PasteConfig | None = None) -> None:
         self.cfg = model_cfg
         self.augment_cfg = augment_cfg or AugmentConfig()
+        _check_share("copy_paste", copy_paste)
         self.copy_paste = float(copy_paste)
         self.paste_cfg = paste_cfg or PasteConfig()
         self.donors: list[Donor] = []
@@ -222,7 +236,8 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
           model_cfg: ModelConfig = ModelConfig(), train_cfg: TrainConfig = TrainConfig(),
           weights: str | Path | None = None, resume: str | Path | None = None,
           trainable_backbone_layers: int = 5, progress: bool = True, log=print) -> dict:
-    """Train, validate after each epoch, write ``last.pt``, ``best.pt`` and ``train_log.jsonl`` into `out_dir`.
+    """Train, validate after every ``val_every`` epochs and the last, write ``last.pt``, ``best.pt`` and
+    ``train_log.jsonl`` into `out_dir`.
 
     Returns the summary written as ``train_summary.json``.
     """
@@ -247,7 +262,7 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
     init = load_initial_weights(model, weights) if weights is not None and resume is None else None
     sampler = CropSampler(train_set, model_cfg, proposals=ProposalConfig(rescue_cores=train_cfg.rescue_proposals),
                           augment_cfg=None if train_cfg.augment else AugmentConfig.identity(),
-                          copy_paste=train_cfg.copy_paste if train_cfg.augment else 0.0)
+                          copy_paste=train_cfg.copy_paste)
     per_epoch = int(math.ceil(len(sampler) / train_cfg.batch_size))
     total = per_epoch * train_cfg.epochs
     if train_cfg.max_iters:
@@ -315,7 +330,7 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
                                         history=history, optimizer=opt.state_dict(), train=asdict(train_cfg),
                                         trainable_backbone_layers=trainable_backbone_layers)
                 torch.save(state, out / "last.pt")
-                if ap50 >= best:
+                if ap50 >= best:        # before the first validation (ap50 -1) best.pt is the latest
                     best = ap50
                     torch.save(state, out / "best.pt")
                 v = rec.get("val") or {}
