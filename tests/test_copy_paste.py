@@ -143,11 +143,13 @@ def test_sampler_pastes_only_when_asked(tmp_path):
                   n_larvae=3, progress=False, right=False)
     ds = load_coco(tmp_path / "coco_left.json")
     plain = CropSampler(ds, ModelConfig())
-    off, on = (CropSampler(ds, ModelConfig(), copy_paste=p) for p in (0.0, 1.0))
+    off = CropSampler(ds, ModelConfig(), copy_paste=0.0)
+    on = CropSampler(ds, ModelConfig(), copy_paste=1.0, paste_proposal_crops=False)
+    every = CropSampler(ds, ModelConfig(), copy_paste=1.0)
     assert not off.donors and on.donors
     nothing = CropSampler(ds, ModelConfig(), copy_paste=1.0)
     nothing.donors = []
-    extra = 0
+    extra = extra_every = 0
     ring = np.ones((9, 9), np.uint8)
     for k in range(len(plain)):
         # explicit 0, and pasting without a donor, draw the crops of a sampler without copy-paste
@@ -156,8 +158,9 @@ def test_sampler_pastes_only_when_asked(tmp_path):
             xb, tb = other.crop(k, np.random.default_rng(k))
             assert np.array_equal(xa.numpy(), xb.numpy()) and np.array_equal(ta["masks"].numpy(), tb["masks"].numpy())
         xc, tc = on.crop(k, np.random.default_rng(k))
-        if on.kinds[k] == 0:   # a crop around a proposal is never pasted into: it keeps teaching what is not a larva
+        if on.kinds[k] == 0:   # larva crops only: a crop around a proposal keeps teaching what is not a larva
             assert np.array_equal(xa.numpy(), xc.numpy())
+            extra_every += len(every.crop(k, np.random.default_rng(k))[1]["masks"]) - len(ta["masks"])
             continue
         extra += len(tc["masks"]) - len(ta["masks"])
         img = xc[0].numpy()
@@ -168,6 +171,7 @@ def test_sampler_pastes_only_when_asked(tmp_path):
     n_larva_crops = int((on.kinds == 1).sum())
     assert n_larva_crops >= 4 and (on.kinds == 0).any()
     assert extra >= n_larva_crops // 2, (extra, n_larva_crops)
+    assert extra_every >= int((on.kinds == 0).sum()) // 2, extra_every   # by default proposal crops get larvae too
     for bad in ({"copy_paste": 1.5}, {"copy_paste": True}, {"copy_paste": 0.5, "augment": False}):
         with pytest.raises(ValueError, match="copy_paste"):
             TrainConfig(**bad)

@@ -292,9 +292,10 @@ def test_cli_train_copy_paste_and_val_every_flags(overfit, tmp_path, capsys):
     out = tmp_path / "cp"
     assert main(["train", str(root / "data"), "--out", str(out), "--val", str(root / "data"), "--max-iters", "1",
                  "--batch-size", "1", "--threads", "2", "--no-progress", "--copy-paste", "0.5",
-                 "--val-every", "2"]) == 0
+                 "--val-every", "2", "--paste-larva-crops-only"]) == 0
     start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
     assert start["train"]["copy_paste"] == 0.5 and start["train"]["val_every"] == 2
+    assert start["train"]["paste_proposal_crops"] is False
     assert start["paste_donors"] >= 1
     capsys.readouterr()
     for flag, value in (("--copy-paste", "1.5"), ("--copy-paste", "-0.1"), ("--val-every", "0")):

@@ -63,9 +63,13 @@ def train(
     separable_roi_align: bool = typer.Option(True, "--separable-roi-align/--torchvision-roi-align",
                                              help="RoIAlign in training as matrix products (same values, "
                                                   "a faster backward pass on a CPU) or torchvision's kernel."),
-    copy_paste: float = typer.Option(0.0, "--copy-paste", help="Share of the larva-centred training crops "
-                                                                "that get 1-2 training larvae pasted in, "
-                                                                "mostly across a larva (0: none)."),
+    copy_paste: float = typer.Option(0.0, "--copy-paste", help="Share of the training crops that get 1-2 "
+                                                                "training larvae pasted in, mostly across a "
+                                                                "larva (0: none)."),
+    paste_proposal_crops: bool = typer.Option(True, "--paste-proposal-crops/--paste-larva-crops-only",
+                                              help="With --copy-paste: paste into every crop, or only into "
+                                                   "those centred on a larva (the crops around proposals "
+                                                   "stay pure negatives)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the crop-based Mask R-CNN; validation mask AP after every epoch (or every --val-every)."""
@@ -98,7 +102,7 @@ def train(
                       seed=seed, threads=threads, max_iters=max_iters, val_images=val_images,
                       val_every=val_every,
                       rescue_proposals=rescue_proposals, separable_roi_align=separable_roi_align,
-                      copy_paste=copy_paste)
+                      copy_paste=copy_paste, paste_proposal_crops=paste_proposal_crops)
     typer.echo(f"training on {len(train_set)} images ({train_set.n_instances} larvae), "
                f"validating on {len(val_set)}; writing {out}")
     summary = run_training(train_set, val_set, out, model_cfg=model_cfg, train_cfg=cfg, weights=weights,

@@ -13,7 +13,8 @@ flips, brightness, contrast, noise) and centre-cropped, so rotations leave no
 empty corners. An instance counts in a crop when at least 30 % of it (and 30
 pixels) is inside.
 
-With ``copy_paste`` the larva-centred crops also get larvae pasted in
+With ``copy_paste`` a share of the crops (or of the larva-centred ones only)
+also get larvae pasted in
 (`pestloc.learn.copy_paste`), before the augmentation.
 
 One *epoch* visits every crop centre of the training set once. After each
@@ -69,8 +70,9 @@ class TrainConfig:
                                          # too, as inference proposes (off: the shipped model's sampling)
     separable_roi_align: bool = True     # RoIAlign as matrix products in training (learn/roi_pool.py): same
                                          # values, a faster backward; off: torchvision's CPU kernel
-    copy_paste: float = 0.0              # share of larva-centred crops that get larvae pasted in (learn/copy_paste.py);
+    copy_paste: float = 0.0              # share of crops that get larvae pasted in (learn/copy_paste.py);
                                          # 0: none, and the crops of earlier recipes draw for draw
+    paste_proposal_crops: bool = True    # off: paste into the larva-centred crops only
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -96,11 +98,12 @@ class CropSampler:
 
     def __init__(self, dataset: CocoDataset, model_cfg: ModelConfig, *, proposals: ProposalConfig | None = None,
                  augment_cfg: AugmentConfig | None = None, copy_paste: float = 0.0,
-                 paste_cfg: PasteConfig | None = None) -> None:
+                 paste_cfg: PasteConfig | None = None, paste_proposal_crops: bool = True) -> None:
         self.cfg = model_cfg
         self.augment_cfg = augment_cfg or AugmentConfig()
         _check_share("copy_paste", copy_paste)
         self.copy_paste = float(copy_paste)
+        self.paste_proposal_crops = bool(paste_proposal_crops)
         self.paste_cfg = paste_cfg or PasteConfig()
         self.donors: list[Donor] = []
         self.images, self.masks, centres, kinds = [], [], [], []
@@ -150,8 +153,9 @@ class CropSampler:
             m = np.pad(m, ((0, 0), (0, ph), (0, pw)))
         m = m[m.any(axis=(1, 2))]
         o = (B - S) // 2
-        # only crops centred on a larva: the crops around proposals keep teaching what is not one
-        if self.copy_paste > 0 and self.kinds[k] == 1 and self.donors and rng.random() < self.copy_paste:
+        # without paste_proposal_crops, the crops around proposals stay pure negatives
+        if self.copy_paste > 0 and (self.paste_proposal_crops or self.kinds[k] == 1) and self.donors \
+                and rng.random() < self.copy_paste:
             patch, m = paste_larvae(patch, m, self.donors, rng, self.paste_cfg, centre_box=(o, o, o + S, o + S))
             m = m[m.any(axis=(1, 2))]
         patch, m = augment(patch, m, rng, self.augment_cfg)
@@ -262,7 +266,7 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
     init = load_initial_weights(model, weights) if weights is not None and resume is None else None
     sampler = CropSampler(train_set, model_cfg, proposals=ProposalConfig(rescue_cores=train_cfg.rescue_proposals),
                           augment_cfg=None if train_cfg.augment else AugmentConfig.identity(),
-                          copy_paste=train_cfg.copy_paste)
+                          copy_paste=train_cfg.copy_paste, paste_proposal_crops=train_cfg.paste_proposal_crops)
     per_epoch = int(math.ceil(len(sampler) / train_cfg.batch_size))
     total = per_epoch * train_cfg.epochs
     if train_cfg.max_iters:
