@@ -25,6 +25,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+def check_share(name: str, v) -> None:
+    """Raise unless `v` is a real number (not a bool) in [0, 1]."""
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not 0.0 <= v <= 1.0:
+        raise ValueError(f"`{name}` must be a number in [0, 1], got {v!r}")
+
+
 @dataclass(frozen=True)
 class PasteConfig:
     """Draw ranges of one copy-paste; every draw is uniform unless noted.
@@ -63,9 +69,7 @@ class PasteConfig:
                     raise ValueError(f"`max_pasted` must be an integer in [1, 10], got {v!r}")
                 continue
             if f.name == "p_cross":
-                if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
-                        or not 0.0 <= v <= 1.0:
-                    raise ValueError(f"`p_cross` must be in [0, 1], got {v!r}")
+                check_share("p_cross", v)
                 continue
             try:
                 lo, hi = (float(x) for x in v)

@@ -14,8 +14,7 @@ empty corners. An instance counts in a crop when at least 30 % of it (and 30
 pixels) is inside.
 
 With ``copy_paste`` a share of the crops (or of the larva-centred ones only)
-also get larvae pasted in
-(`pestloc.learn.copy_paste`), before the augmentation.
+also get larvae pasted in (`pestloc.learn.copy_paste`), before the augmentation.
 
 One *epoch* visits every crop centre of the training set once. After each
 epoch (every ``val_every`` epochs, and the last) the whole inference path
@@ -39,7 +38,7 @@ import torch
 
 from ..errors import InputError
 from .augment import AugmentConfig, augment
-from .copy_paste import Donor, PasteConfig, donors_from, paste_larvae
+from .copy_paste import Donor, PasteConfig, check_share, donors_from, paste_larvae
 from .crops import ProposalConfig, layout_crops, propose
 from .data import CocoDataset, boxes_from_masks
 from .model import ModelConfig, TorchRunner, build_model, checkpoint_dict, load_checkpoint
@@ -83,14 +82,9 @@ class TrainConfig:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
         if not self.lr > 0:
             raise ValueError(f"`lr` must be > 0, got {self.lr}")
-        _check_share("copy_paste", self.copy_paste)
+        check_share("copy_paste", self.copy_paste)
         if self.copy_paste > 0 and not self.augment:
             raise ValueError("`copy_paste` is an augmentation: it needs `augment` on")
-
-
-def _check_share(name: str, v) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not 0.0 <= v <= 1.0:
-        raise ValueError(f"`{name}` must be a number in [0, 1], got {v!r}")
 
 
 class CropSampler:
@@ -101,7 +95,7 @@ class CropSampler:
                  paste_cfg: PasteConfig | None = None, paste_proposal_crops: bool = True) -> None:
         self.cfg = model_cfg
         self.augment_cfg = augment_cfg or AugmentConfig()
-        _check_share("copy_paste", copy_paste)
+        check_share("copy_paste", copy_paste)
         self.copy_paste = float(copy_paste)
         self.paste_proposal_crops = bool(paste_proposal_crops)
         self.paste_cfg = paste_cfg or PasteConfig()
