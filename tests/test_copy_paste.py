@@ -144,12 +144,13 @@ def test_sampler_pastes_only_when_asked(tmp_path):
     ds = load_coco(tmp_path / "coco_left.json")
     plain = CropSampler(ds, ModelConfig())
     off = CropSampler(ds, ModelConfig(), copy_paste=0.0)
-    on = CropSampler(ds, ModelConfig(), copy_paste=1.0, paste_proposal_crops=False)
+    on = CropSampler(ds, ModelConfig(), copy_paste=1.0, paste_proposal_share=0.0)
     every = CropSampler(ds, ModelConfig(), copy_paste=1.0)
-    assert not off.donors and on.donors
+    props = CropSampler(ds, ModelConfig(), copy_paste=0.0, paste_proposal_share=1.0)   # proposal crops only
+    assert not off.donors and on.donors and props.donors
     nothing = CropSampler(ds, ModelConfig(), copy_paste=1.0)
     nothing.donors = []
-    extra = extra_every = 0
+    extra = extra_every = extra_props = 0
     ring = np.ones((9, 9), np.uint8)
     for k in range(len(plain)):
         # explicit 0, and pasting without a donor, draw the crops of a sampler without copy-paste
@@ -158,6 +159,11 @@ def test_sampler_pastes_only_when_asked(tmp_path):
             xb, tb = other.crop(k, np.random.default_rng(k))
             assert np.array_equal(xa.numpy(), xb.numpy()) and np.array_equal(ta["masks"].numpy(), tb["masks"].numpy())
         xc, tc = on.crop(k, np.random.default_rng(k))
+        xp, tp = props.crop(k, np.random.default_rng(k))
+        if on.kinds[k] == 1:
+            assert np.array_equal(xa.numpy(), xp.numpy())
+        else:
+            extra_props += len(tp["masks"]) - len(ta["masks"])
         if on.kinds[k] == 0:   # larva crops only: a crop around a proposal keeps teaching what is not a larva
             assert np.array_equal(xa.numpy(), xc.numpy())
             extra_every += len(every.crop(k, np.random.default_rng(k))[1]["masks"]) - len(ta["masks"])
@@ -172,6 +178,7 @@ def test_sampler_pastes_only_when_asked(tmp_path):
     assert n_larva_crops >= 4 and (on.kinds == 0).any()
     assert extra >= n_larva_crops // 2, (extra, n_larva_crops)
     assert extra_every >= int((on.kinds == 0).sum()) // 2, extra_every   # by default proposal crops get larvae too
+    assert extra_props >= int((on.kinds == 0).sum()) // 2, extra_props
     for bad in ({"copy_paste": 1.5}, {"copy_paste": True}, {"copy_paste": 0.5, "augment": False}):
         with pytest.raises(ValueError, match="copy_paste"):
             TrainConfig(**bad)
@@ -179,3 +186,10 @@ def test_sampler_pastes_only_when_asked(tmp_path):
         TrainConfig(val_every=1.5)
     with pytest.raises(ValueError, match="copy_paste"):
         CropSampler(ds, ModelConfig(), copy_paste=-0.1)
+    for bad in ({"paste_proposal_share": 1.5}, {"paste_proposal_share": -0.5}):
+        with pytest.raises(ValueError, match="paste_proposal_share"):
+            TrainConfig(**bad)
+        with pytest.raises(ValueError, match="paste_proposal_share"):
+            CropSampler(ds, ModelConfig(), **bad)
+    with pytest.raises(ValueError, match="augment"):
+        TrainConfig(paste_proposal_share=0.5, augment=False)

@@ -295,9 +295,13 @@ def test_cli_train_copy_paste_and_val_every_flags(overfit, tmp_path, capsys):
                  "--val-every", "2", "--paste-larva-crops-only"]) == 0
     start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
     assert start["train"]["copy_paste"] == 0.5 and start["train"]["val_every"] == 2
-    assert start["train"]["paste_proposal_crops"] is False
+    assert start["train"]["paste_proposal_share"] == 0.0
     assert start["paste_donors"] >= 1
     capsys.readouterr()
-    for flag, value in (("--copy-paste", "1.5"), ("--copy-paste", "-0.1"), ("--val-every", "0")):
+    for flag, value in (("--copy-paste", "1.5"), ("--copy-paste", "-0.1"), ("--val-every", "0"),
+                        ("--paste-proposal-share", "2")):
         assert main(["train", str(root / "data"), "--out", str(tmp_path / "x"), flag, value]) == 2
         assert flag in capsys.readouterr().err
+    assert main(["train", str(root / "data"), "--out", str(tmp_path / "x"), "--paste-larva-crops-only",
+                 "--paste-proposal-share", "0.3"]) == 2
+    assert "--paste-larva-crops-only" in capsys.readouterr().err

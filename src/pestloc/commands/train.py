@@ -66,10 +66,12 @@ def train(
     copy_paste: float = typer.Option(0.0, "--copy-paste", help="Share of the training crops that get 1-2 "
                                                                 "training larvae pasted in, mostly across a "
                                                                 "larva (0: none)."),
-    paste_proposal_crops: bool = typer.Option(True, "--paste-proposal-crops/--paste-larva-crops-only",
-                                              help="With --copy-paste: paste into every crop, or only into "
-                                                   "those centred on a larva (the crops around proposals "
-                                                   "stay pure negatives)."),
+    paste_proposal_share: float = typer.Option(None, "--paste-proposal-share",
+                                               help="Share of the crops around proposals (the network's "
+                                                    "negatives) that get larvae pasted in; default: "
+                                                    "--copy-paste's share, 0: they stay pure negatives."),
+    larva_crops_only: bool = typer.Option(False, "--paste-larva-crops-only",
+                                          help="Same as --paste-proposal-share 0."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the crop-based Mask R-CNN; validation mask AP after every epoch (or every --val-every)."""
@@ -87,6 +89,12 @@ def train(
         raise InputError("--epochs, --batch-size and --val-every must be >= 1 and --lr > 0")
     if not 0.0 <= copy_paste <= 1.0:
         raise InputError(f"--copy-paste must be in [0, 1], got {copy_paste}")
+    if larva_crops_only:
+        if paste_proposal_share not in (None, 0.0):
+            raise InputError("--paste-larva-crops-only means --paste-proposal-share 0: give one of them")
+        paste_proposal_share = 0.0
+    if paste_proposal_share is not None and not 0.0 <= paste_proposal_share <= 1.0:
+        raise InputError(f"--paste-proposal-share must be in [0, 1], got {paste_proposal_share}")
     if trainable_layers is not None and not 0 <= trainable_layers <= 5:
         raise InputError(f"--trainable-layers must be in 0..5, got {trainable_layers}")
     ds = load_coco(coco_path(data))
@@ -102,7 +110,7 @@ def train(
                       seed=seed, threads=threads, max_iters=max_iters, val_images=val_images,
                       val_every=val_every,
                       rescue_proposals=rescue_proposals, separable_roi_align=separable_roi_align,
-                      copy_paste=copy_paste, paste_proposal_crops=paste_proposal_crops)
+                      copy_paste=copy_paste, paste_proposal_share=paste_proposal_share)
     typer.echo(f"training on {len(train_set)} images ({train_set.n_instances} larvae), "
                f"validating on {len(val_set)}; writing {out}")
     summary = run_training(train_set, val_set, out, model_cfg=model_cfg, train_cfg=cfg, weights=weights,

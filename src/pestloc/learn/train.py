@@ -71,7 +71,8 @@ class TrainConfig:
                                          # values, a faster backward; off: torchvision's CPU kernel
     copy_paste: float = 0.0              # share of crops that get larvae pasted in (learn/copy_paste.py);
                                          # 0: none, and the crops of earlier recipes draw for draw
-    paste_proposal_crops: bool = True    # off: paste into the larva-centred crops only
+    paste_proposal_share: float | None = None  # share of the crops around proposals that get a paste;
+                                         # None: `copy_paste`, 0: they stay pure negatives
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -83,7 +84,9 @@ class TrainConfig:
         if not self.lr > 0:
             raise ValueError(f"`lr` must be > 0, got {self.lr}")
         check_share("copy_paste", self.copy_paste)
-        if self.copy_paste > 0 and not self.augment:
+        if self.paste_proposal_share is not None:
+            check_share("paste_proposal_share", self.paste_proposal_share)
+        if (self.copy_paste > 0 or self.paste_proposal_share) and not self.augment:
             raise ValueError("`copy_paste` is an augmentation: it needs `augment` on")
 
 
@@ -92,12 +95,16 @@ class CropSampler:
 
     def __init__(self, dataset: CocoDataset, model_cfg: ModelConfig, *, proposals: ProposalConfig | None = None,
                  augment_cfg: AugmentConfig | None = None, copy_paste: float = 0.0,
-                 paste_cfg: PasteConfig | None = None, paste_proposal_crops: bool = True) -> None:
+                 paste_cfg: PasteConfig | None = None, paste_proposal_share: float | None = None) -> None:
         self.cfg = model_cfg
         self.augment_cfg = augment_cfg or AugmentConfig()
         check_share("copy_paste", copy_paste)
         self.copy_paste = float(copy_paste)
-        self.paste_proposal_crops = bool(paste_proposal_crops)
+        if paste_proposal_share is not None:
+            check_share("paste_proposal_share", paste_proposal_share)
+        # the share of pasted crops by kind: [around a proposal, centred on a larva]
+        self.paste_share = (float(copy_paste if paste_proposal_share is None else paste_proposal_share),
+                            self.copy_paste)
         self.paste_cfg = paste_cfg or PasteConfig()
         self.donors: list[Donor] = []
         self.images, self.masks, centres, kinds = [], [], [], []
@@ -112,7 +119,7 @@ class CropSampler:
             self.images.append(grey)      # inference sees grey too (copied into 3 channels if need be)
             m = s.masks()
             self.masks.append(m)
-            if self.copy_paste > 0:
+            if max(self.paste_share) > 0:
                 self.donors.extend(donors_from(grey, m))
             for b in boxes_from_masks(m):
                 centres.append((i, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2))
@@ -147,9 +154,10 @@ class CropSampler:
             m = np.pad(m, ((0, 0), (0, ph), (0, pw)))
         m = m[m.any(axis=(1, 2))]
         o = (B - S) // 2
-        # without paste_proposal_crops, the crops around proposals stay pure negatives
-        if self.copy_paste > 0 and (self.paste_proposal_crops or self.kinds[k] == 1) and self.donors \
-                and rng.random() < self.copy_paste:
+        # a share of 0 draws nothing: those crops are cut as without copy-paste (a proposal crop stays a
+        # pure negative)
+        share = self.paste_share[int(self.kinds[k])]
+        if share > 0 and self.donors and rng.random() < share:
             patch, m = paste_larvae(patch, m, self.donors, rng, self.paste_cfg, centre_box=(o, o, o + S, o + S))
             m = m[m.any(axis=(1, 2))]
         patch, m = augment(patch, m, rng, self.augment_cfg)
@@ -260,7 +268,8 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
     init = load_initial_weights(model, weights) if weights is not None and resume is None else None
     sampler = CropSampler(train_set, model_cfg, proposals=ProposalConfig(rescue_cores=train_cfg.rescue_proposals),
                           augment_cfg=None if train_cfg.augment else AugmentConfig.identity(),
-                          copy_paste=train_cfg.copy_paste, paste_proposal_crops=train_cfg.paste_proposal_crops)
+                          copy_paste=train_cfg.copy_paste,
+                          paste_proposal_share=train_cfg.paste_proposal_share)
     per_epoch = int(math.ceil(len(sampler) / train_cfg.batch_size))
     total = per_epoch * train_cfg.epochs
     if train_cfg.max_iters:
