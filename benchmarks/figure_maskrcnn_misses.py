@@ -35,17 +35,39 @@ def _outline(img, mask, colour) -> None:
     cv2.drawContours(img, cs, -1, colour, 1)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("rows", nargs="*", default=list(DEFAULT_ROWS), metavar="SEED:LARVA")
+def figure_args(doc: str, rows, out: str) -> argparse.Namespace:
+    """The command line of a figure script: SEED:LARVA rows, --model, --cache, --out."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("rows", nargs="*", default=list(rows), metavar="SEED:LARVA")
     ap.add_argument("--model", default="shipped")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache"))
-    ap.add_argument("--out", type=Path, default=Path("docs/img/maskrcnn_misses.png"))
-    args = ap.parse_args()
+    ap.add_argument("--out", type=Path, default=Path(out))
+    return ap.parse_args()
+
+
+def scene_around(cache: Path, item: str, half: int):
+    """Scene `SEED:LARVA` (cached), the larva's id, and the top-left corner and slices of a
+    (2 half)-pixel square cut around the larva, inside the image."""
+    from pestloc.synthetic import PRESETS
+
+    seed, larva = (int(v) for v in item.split(":"))
+    sc = _load_or_make(cache, "test_default" if seed >= 1000 else "tune_default", PRESETS["default"], seed, ROI)
+    inst = sc["inst"]
+    if not (inst == larva).any():
+        raise SystemExit(f"seed {seed} has no visible larva {larva}")
+    ys, xs = np.nonzero(inst == larva)
+    cy, cx = int(ys.mean()), int(xs.mean())
+    H, W = inst.shape
+    y0, x0 = min(max(cy - half, 0), H - 2 * half), min(max(cx - half, 0), W - 2 * half)
+    return sc, seed, larva, (x0, y0), (slice(y0, y0 + 2 * half), slice(x0, x0 + 2 * half))
+
+
+def main() -> None:
+    args = figure_args(__doc__, DEFAULT_ROWS, "docs/img/maskrcnn_misses.png")
 
     from pestloc.segmentation.base import ScaleHint
     from pestloc.segmentation.maskrcnn import MaskRcnnSegmenter
-    from pestloc.synthetic import PRESETS, default_calibration
+    from pestloc.synthetic import default_calibration
 
     cal = default_calibration(rng=0)
     seg = MaskRcnnSegmenter(None if args.model == "shipped" else args.model,
@@ -53,22 +75,13 @@ def main() -> None:
     seg.keep_ranked = True
     rows = []
     for item in args.rows:
-        seed, larva = (int(v) for v in item.split(":"))
-        sc = _load_or_make(args.cache, "test_default" if seed >= 1000 else "tune_default", PRESETS["default"],
-                           seed, ROI)
+        sc, seed, larva, _, cut = scene_around(args.cache, item, HALF)
         out = seg.segment(sc["left"])
         low = seg.last_ranked[len(out):]
         inst = sc["inst"]
-        if not (inst == larva).any():
-            raise SystemExit(f"seed {seed} has no visible larva {larva}")
-        ys, xs = np.nonzero(inst == larva)
-        cy, cx = int(ys.mean()), int(xs.mean())
-        H, W = inst.shape
-        y0, x0 = min(max(cy - HALF, 0), H - 2 * HALF), min(max(cx - HALF, 0), W - 2 * HALF)
         big = lambda a: cv2.resize(a, None, fx=ZOOM, fy=ZOOM, interpolation=cv2.INTER_NEAREST)  # noqa: E731
-        grey = cv2.cvtColor(sc["left"][y0:y0 + 2 * HALF, x0:x0 + 2 * HALF], cv2.COLOR_GRAY2BGR)
+        grey = cv2.cvtColor(sc["left"][cut], cv2.COLOR_GRAY2BGR)
         panels = [big(grey), big(grey), big(grey)]
-        cut = (slice(y0, y0 + 2 * HALF), slice(x0, x0 + 2 * HALF))
         for k in np.unique(inst[cut]):
             if k:
                 _outline(panels[1], big((inst[cut] == k).astype(np.uint8)), (0, 255, 255) if k == larva

@@ -18,34 +18,24 @@ arc-length midpoint (docs/maskrcnn.md).
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
 import cv2
 import numpy as np
 
-from bench_segmentation import _load_or_make
 from diagnose_maskrcnn import _full
-from figure_maskrcnn_misses import _outline
+from figure_maskrcnn_misses import _outline, figure_args, scene_around
 
-ROI = (768, 512, 1536, 1024)
 DEFAULT_ROWS = ("1014:1", "1007:3", "1033:2")
 HALF = 100         # half side of the cut, image pixels
 ZOOM = 2
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("rows", nargs="*", default=list(DEFAULT_ROWS), metavar="SEED:LARVA")
-    ap.add_argument("--model", default="shipped")
-    ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache"))
-    ap.add_argument("--out", type=Path, default=Path("docs/img/maskrcnn_spurs.png"))
-    args = ap.parse_args()
+    args = figure_args(__doc__, DEFAULT_ROWS, "docs/img/maskrcnn_spurs.png")
 
     from pestloc.segmentation.base import ScaleHint
     from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
     from pestloc.strike import strike_point
-    from pestloc.synthetic import PRESETS, default_calibration
+    from pestloc.synthetic import default_calibration
 
     cal = default_calibration(rng=0)
     model = None if args.model == "shipped" else args.model
@@ -57,19 +47,10 @@ def main() -> None:
                                              4, colour, -1, cv2.LINE_AA)
     rows = []
     for item in args.rows:
-        seed, larva = (int(v) for v in item.split(":"))
-        sc = _load_or_make(args.cache, "test_default" if seed >= 1000 else "tune_default", PRESETS["default"],
-                           seed, ROI)
+        sc, seed, larva, (x0, y0), cut = scene_around(args.cache, item, HALF)
         inst = sc["inst"]
         truth = inst == larva
-        if not truth.any():
-            raise SystemExit(f"seed {seed} has no visible larva {larva}")
         gt = next(lv for lv in sc["gt"]["larvae"] if lv["id"] == larva)
-        ys, xs = np.nonzero(truth)
-        cy, cx = int(ys.mean()), int(xs.mean())
-        H, W = inst.shape
-        y0, x0 = min(max(cy - HALF, 0), H - 2 * HALF), min(max(cx - HALF, 0), W - 2 * HALF)
-        cut = (slice(y0, y0 + 2 * HALF), slice(x0, x0 + 2 * HALF))
         grey = cv2.cvtColor(sc["left"][cut], cv2.COLOR_GRAY2BGR)
         panels = [big(grey) for _ in range(3)]
         _outline(panels[0], big(truth[cut].astype(np.uint8)), (0, 200, 0))
