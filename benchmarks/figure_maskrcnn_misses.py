@@ -35,6 +35,20 @@ def _outline(img, mask, colour) -> None:
     cv2.drawContours(img, cs, -1, colour, 1)
 
 
+def labelled_row(panels, seed: int, larva: int) -> np.ndarray:
+    """Panels side by side with white gaps, labelled with the scene and the larva."""
+    row = np.hstack([np.pad(p, ((2, 2), (2, 2), (0, 0)), constant_values=255) for p in panels])
+    cv2.putText(row, f"seed {seed}, larva {larva}", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1,
+                cv2.LINE_AA)
+    return row
+
+
+def write_figure(out: Path, rows) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), np.vstack(rows), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    print(f"wrote {out}")
+
+
 def figure_args(doc: str, rows, out: str) -> argparse.Namespace:
     """The command line of a figure script: SEED:LARVA rows, --model, --cache, --out."""
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
@@ -95,13 +109,8 @@ def main() -> None:
                 yy, xx = np.nonzero(m)
                 cv2.putText(panels[2], f"{d.score:.2f}", (int(xx.min()) * ZOOM, max(int(yy.min()) * ZOOM - 4, 12)),
                             cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
-        row = np.hstack([np.pad(p, ((2, 2), (2, 2), (0, 0)), constant_values=255) for p in panels])
-        cv2.putText(row, f"seed {seed}, larva {larva}", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1,
-                    cv2.LINE_AA)
-        rows.append(row)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(args.out), np.vstack(rows), [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    print(f"wrote {args.out}")
+        rows.append(labelled_row(panels, seed, larva))
+    write_figure(args.out, rows)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from diagnose_maskrcnn import _full
-from figure_maskrcnn_misses import _outline, figure_args, scene_around
+from figure_maskrcnn_misses import _outline, figure_args, labelled_row, scene_around, write_figure
 
 DEFAULT_ROWS = ("1014:1", "1007:3", "1033:2")
 HALF = 100         # half side of the cut, image pixels
@@ -64,13 +64,8 @@ def main() -> None:
             if seg is segs[1]:
                 p = strike_point(d.mask).point_xy + d.offset_xy
                 dot(panel, (p[0] - x0, p[1] - y0), (0, 0, 255))
-        row = np.hstack([np.pad(p, ((2, 2), (2, 2), (0, 0)), constant_values=255) for p in panels])
-        cv2.putText(row, f"seed {seed}, larva {larva}", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1,
-                    cv2.LINE_AA)
-        rows.append(row)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(args.out), np.vstack(rows), [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    print(f"wrote {args.out}")
+        rows.append(labelled_row(panels, seed, larva))
+    write_figure(args.out, rows)
 
 
 if __name__ == "__main__":
