@@ -13,8 +13,9 @@ flips, brightness, contrast, noise) and centre-cropped, so rotations leave no
 empty corners. An instance counts in a crop when at least 30 % of it (and 30
 pixels) is inside.
 
-With ``copy_paste`` a share of the crops (or of the larva-centred ones only)
-also get larvae pasted in (`pestloc.learn.copy_paste`), before the augmentation.
+With ``copy_paste`` a share of the larva-centred crops, and ``paste_proposal_share``
+of the crops around proposals (by default the same share), also get larvae pasted
+in (`pestloc.learn.copy_paste`), before the augmentation.
 
 One *epoch* visits every crop centre of the training set once. After each
 epoch (every ``val_every`` epochs, and the last) the whole inference path
