@@ -305,3 +305,79 @@ def test_cli_train_copy_paste_and_val_every_flags(overfit, tmp_path, capsys):
     assert main(["train", str(root / "data"), "--out", str(tmp_path / "x"), "--paste-larva-crops-only",
                  "--paste-proposal-share", "0.3"]) == 2
     assert "--paste-larva-crops-only" in capsys.readouterr().err
+
+
+def test_weight_average_follows_its_rule_and_leaves_training_alone(overfit, tmp_path):
+    import json
+
+    from pestloc.learn.ema import WeightAverage
+
+    # The rule: d = min(decay, (1 + n) / (10 + n)); integer buffers are copied.
+    net = torch.nn.Sequential(torch.nn.Linear(2, 1), torch.nn.BatchNorm1d(1))
+    avg = WeightAverage(net, 0.5)
+    start = net[0].weight.detach().clone()
+    with torch.no_grad():
+        net[0].weight.add_(1.0)
+    net[1].num_batches_tracked += 7
+    avg.update(net)                                    # d = min(0.5, 1 / 10) = 0.1
+    assert torch.allclose(avg.average[0].weight, 0.1 * start + 0.9 * (start + 1.0))
+    assert int(avg.average[1].num_batches_tracked) == 7
+    assert avg.rate() == pytest.approx(2 / 11)
+    avg.steps = 10_000
+    assert avg.rate() == 0.5
+    assert not any(p.requires_grad for p in avg.average.parameters())
+    for bad in (1.0, -0.1, True, "0.9"):
+        with pytest.raises(ValueError, match="ema"):
+            TrainConfig(ema=bad)
+
+    # In training: the weights, and so last.pt, do not depend on the average; the average differs from
+    # them, is validated beside them and loads like any checkpoint.
+    ds, _, _ = overfit
+    weights = {}
+    for decay in (0.0, 0.9):
+        cfg = TrainConfig(epochs=2, batch_size=2, optimizer="adamw", lr=2e-3, threads=2, seed=0, ema=decay)
+        summary = train(ds, ds, tmp_path / str(decay), train_cfg=cfg, progress=False, log=lambda s: None)
+        weights[decay] = load_checkpoint(tmp_path / str(decay) / "last.pt")[2]["state_dict"]
+    assert all(torch.equal(weights[0.0][k], weights[0.9][k]) for k in weights[0.0])
+    assert not (tmp_path / "0.0" / "last_ema.pt").exists()
+    model, _, ck = load_checkpoint(tmp_path / "0.9" / "last_ema.pt")
+    steps = summary["iterations"]
+    assert ck["ema_steps"] == steps and ck["ema_decay"] == 0.9
+    floats = [k for k, v in weights[0.9].items() if v.is_floating_point()]
+    assert any(not torch.equal(ck["state_dict"][k], weights[0.9][k]) for k in floats)
+    last = summary["history"][-1]
+    assert {"AP50", "F1"} <= last["val_ema"].keys() and {"AP50", "F1"} <= last["val"].keys()
+    log = [json.loads(line) for line in (tmp_path / "0.9" / "train_log.jsonl").read_text().splitlines()]
+    assert all("val_ema" in r for r in log if r.get("event") == "epoch")
+
+
+def test_weight_average_resumes_from_the_checkpoint(overfit, tmp_path):
+    # Two iterations, then two more from last.pt: the average goes on from the checkpoint's, step count and all.
+    ds, _, _ = overfit
+    cfg = TrainConfig(epochs=200, batch_size=2, optimizer="adamw", lr=2e-3, threads=2, seed=0, ema=0.9,
+                      augment=False, max_iters=2)
+    train(ds, None, tmp_path / "a", train_cfg=cfg, progress=False, log=lambda s: None)
+    first = load_checkpoint(tmp_path / "a" / "last_ema.pt")[2]["state_dict"]
+    from dataclasses import replace
+    train(ds, None, tmp_path / "a", train_cfg=replace(cfg, max_iters=4), resume=tmp_path / "a" / "last.pt",
+          progress=False, log=lambda s: None)
+    ck = load_checkpoint(tmp_path / "a" / "last_ema.pt")[2]
+    assert ck["ema_steps"] == 4
+    assert any(not torch.equal(first[k], ck["state_dict"][k]) for k in first if first[k].is_floating_point())
+
+
+def test_cli_train_ema_flag(overfit, tmp_path, capsys):
+    import json
+
+    from pestloc.cli import main
+
+    _, root, _ = overfit
+    out = tmp_path / "ema"
+    assert main(["train", str(root / "data"), "--out", str(out), "--val", str(root / "data"), "--max-iters", "1",
+                 "--batch-size", "1", "--threads", "2", "--no-progress", "--ema", "0.99"]) == 0
+    start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+    assert start["train"]["ema"] == 0.99 and (out / "last_ema.pt").is_file()
+    assert "last_val_ema" in capsys.readouterr().out
+    for value in ("1", "-0.5"):
+        assert main(["train", str(root / "data"), "--out", str(tmp_path / "x"), "--ema", value]) == 2
+        assert "--ema" in capsys.readouterr().err

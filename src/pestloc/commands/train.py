@@ -36,7 +36,8 @@ def coco_path(data: Path, what: str = "training data") -> Path:
 
 def train(
     data: Path = typer.Argument(..., help="COCO instances JSON, or a `pestloc synth` folder (coco_left.json)."),
-    out: Path = typer.Option(..., "--out", help="Output folder: last.pt, best.pt, train_log.jsonl, train_summary.json."),
+    out: Path = typer.Option(..., "--out", help="Output folder: last.pt, best.pt, train_log.jsonl, train_summary.json "
+                                                "(and last_ema.pt with --ema)."),
     val: Path = typer.Option(None, "--val", help="Validation COCO file or folder (default: split DATA by source)."),
     val_fraction: float = typer.Option(0.2, "--val-fraction", help="Share of DATA's source images for validation."),
     backbone: str = typer.Option("lite", "--backbone", help="lite (crops, CPU) or resnet50 (the reference's)."),
@@ -72,6 +73,9 @@ def train(
                                                     "--copy-paste's share, 0: they stay pure negatives."),
     larva_crops_only: bool = typer.Option(False, "--paste-larva-crops-only",
                                           help="Same as --paste-proposal-share 0."),
+    ema: float = typer.Option(0.0, "--ema", help="Also keep a moving average of the weights with this decay "
+                                                  "(0.999: about the last 1000 steps), validated beside them "
+                                                  "and written as last_ema.pt (0: off)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the crop-based Mask R-CNN; validation mask AP after every epoch (or every --val-every)."""
@@ -95,6 +99,8 @@ def train(
         paste_proposal_share = 0.0
     if paste_proposal_share is not None and not 0.0 <= paste_proposal_share <= 1.0:
         raise InputError(f"--paste-proposal-share must be in [0, 1], got {paste_proposal_share}")
+    if not 0.0 <= ema < 1.0:
+        raise InputError(f"--ema must be in [0, 1) (0: off), got {ema}")
     if trainable_layers is not None and not 0 <= trainable_layers <= 5:
         raise InputError(f"--trainable-layers must be in 0..5, got {trainable_layers}")
     ds = load_coco(coco_path(data))
@@ -110,11 +116,13 @@ def train(
                       seed=seed, threads=threads, max_iters=max_iters, val_images=val_images,
                       val_every=val_every,
                       rescue_proposals=rescue_proposals, separable_roi_align=separable_roi_align,
-                      copy_paste=copy_paste, paste_proposal_share=paste_proposal_share)
+                      copy_paste=copy_paste, paste_proposal_share=paste_proposal_share, ema=ema)
     typer.echo(f"training on {len(train_set)} images ({train_set.n_instances} larvae), "
                f"validating on {len(val_set)}; writing {out}")
     summary = run_training(train_set, val_set, out, model_cfg=model_cfg, train_cfg=cfg, weights=weights,
                            resume=resume, trainable_backbone_layers=tl, progress=progress, log=typer.echo)
     last = summary["history"][-1] if summary["history"] else {}
-    typer.echo(json.dumps({"wall_s": round(summary["wall_s"], 1), "best_ap50": summary["best_ap50"],
-                           "last_val": last.get("val")}, indent=1))
+    report = {"wall_s": round(summary["wall_s"], 1), "best_ap50": summary["best_ap50"], "last_val": last.get("val")}
+    if "val_ema" in last:
+        report["last_val_ema"] = last["val_ema"]
+    typer.echo(json.dumps(report, indent=1))

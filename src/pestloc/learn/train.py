@@ -22,7 +22,9 @@ epoch (every ``val_every`` epochs, and the last) the whole inference path
 (`MaskRcnnSegmenter` with the torch model) runs on the validation images and
 COCO mask AP is computed with pycocotools; the validated checkpoint with the
 best AP50 is kept as ``best.pt`` beside ``last.pt`` and the log
-``train_log.jsonl``.
+``train_log.jsonl``. With ``ema`` a moving average of the weights
+(`pestloc.learn.ema`) is validated too and written as ``last_ema.pt``, a
+checkpoint that `pestloc export` takes like any other.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from .augment import AugmentConfig, augment
 from .copy_paste import Donor, PasteConfig, check_share, donors_from, paste_larvae
 from .crops import ProposalConfig, layout_crops, propose
 from .data import CocoDataset, boxes_from_masks
+from .ema import WeightAverage, check_decay
 from .model import ModelConfig, TorchRunner, build_model, checkpoint_dict, load_checkpoint
 from .roi_pool import set_separable
 
@@ -74,6 +77,8 @@ class TrainConfig:
                                          # 0: none, and the crops of earlier recipes draw for draw
     paste_proposal_share: float | None = None  # share of the crops around proposals that get a paste;
                                          # None: `copy_paste`, 0: they stay pure negatives
+    ema: float = 0.0                     # decay of a moving average of the weights (learn/ema.py), written
+                                         # as last_ema.pt and validated beside the weights; 0: none
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -87,6 +92,7 @@ class TrainConfig:
         check_share("copy_paste", self.copy_paste)
         if self.paste_proposal_share is not None:
             check_share("paste_proposal_share", self.paste_proposal_share)
+        check_decay(self.ema)
         if (self.copy_paste > 0 or self.paste_proposal_share) and not self.augment:
             raise ValueError("`copy_paste` is an augmentation: it needs `augment` on")
 
@@ -267,6 +273,13 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
         ck = None
     set_separable(model, train_cfg.separable_roi_align)
     init = load_initial_weights(model, weights) if weights is not None and resume is None else None
+    ema = None
+    if train_cfg.ema > 0:
+        ema = WeightAverage(model, train_cfg.ema)
+        if ck is not None and "ema" in ck:
+            ema.load_state_dict(ck["ema"])
+        elif ck is not None:
+            log("the checkpoint holds no weight average: it starts from the resumed weights")
     sampler = CropSampler(train_set, model_cfg, proposals=ProposalConfig(rescue_cores=train_cfg.rescue_proposals),
                           augment_cfg=None if train_cfg.augment else AugmentConfig.identity(),
                           copy_paste=train_cfg.copy_paste,
@@ -312,6 +325,8 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 10.0)
             opt.step()
+            if ema is not None:
+                ema.update(model)
             for k, v in losses.items():
                 x = float(v.detach())
                 running[k] = 0.9 * running.get(k, x) + 0.1 * x
@@ -328,23 +343,33 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
                 if val_set is not None and len(val_set) and ((epoch + 1) % train_cfg.val_every == 0 or it == total):
                     model.eval()
                     rec["val"] = validate(model, model_cfg, val_set, max_images=train_cfg.val_images)
+                    if ema is not None:
+                        rec["val_ema"] = validate(ema.average, model_cfg, val_set, max_images=train_cfg.val_images)
                     model.train()
                 history.append(rec)
                 with log_path.open("a") as fh:
                     fh.write(json.dumps(rec) + "\n")
                 ap50 = rec.get("val", {}).get("AP50")
                 ap50 = -1.0 if ap50 is None else ap50          # a validation set without larvae has no AP
+                extra = {} if ema is None else {"ema": ema.state_dict()}
                 state = checkpoint_dict(model, model_cfg, iteration=it, best_ap50=max(best, ap50),
                                         history=history, optimizer=opt.state_dict(), train=asdict(train_cfg),
-                                        trainable_backbone_layers=trainable_backbone_layers)
+                                        trainable_backbone_layers=trainable_backbone_layers, **extra)
                 torch.save(state, out / "last.pt")
+                if ema is not None:
+                    torch.save(checkpoint_dict(ema.average, model_cfg, iteration=it, history=history,
+                                               train=asdict(train_cfg), ema_decay=ema.decay, ema_steps=ema.steps,
+                                               trainable_backbone_layers=trainable_backbone_layers),
+                               out / "last_ema.pt")
                 if ap50 >= best:        # before the first validation (ap50 -1) best.pt is the latest
                     best = ap50
                     torch.save(state, out / "best.pt")
-                v = rec.get("val") or {}
+                v, ve = rec.get("val") or {}, rec.get("val_ema") or {}
                 log(f"epoch {epoch + 1}: loss {rec['loss']:.3f}"
                     + (f", val AP {v['AP']:.3f} AP50 {v['AP50']:.3f}" if v.get("AP") is not None else "")
-                    + (f", F1 {v['F1']:.3f}" if v else ""))
+                    + (f", F1 {v['F1']:.3f}" if v else "")
+                    + (f"; average: AP {ve['AP']:.3f} AP50 {ve['AP50']:.3f}" if ve.get("AP") is not None else "")
+                    + (f", F1 {ve['F1']:.3f}" if ve else ""))
     summary = {**meta, "wall_s": time.perf_counter() - t_start, "best_ap50": best, "history": history}
     (out / "train_summary.json").write_text(json.dumps(summary, indent=1))
     return summary
