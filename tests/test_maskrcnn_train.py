@@ -347,6 +347,8 @@ def test_weight_average_follows_its_rule_and_leaves_training_alone(overfit, tmp_
     assert any(not torch.equal(ck["state_dict"][k], weights[0.9][k]) for k in floats)
     last = summary["history"][-1]
     assert {"AP50", "F1"} <= last["val_ema"].keys() and {"AP50", "F1"} <= last["val"].keys()
+    # last_ema.pt carries the average's validation as `val`, where export reads the operating threshold
+    assert [h.get("val") for h in ck["history"]] == [h.get("val_ema") for h in summary["history"]]
     log = [json.loads(line) for line in (tmp_path / "0.9" / "train_log.jsonl").read_text().splitlines()]
     assert all("val_ema" in r for r in log if r.get("event") == "epoch")
 

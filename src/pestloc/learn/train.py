@@ -357,7 +357,10 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
                                         trainable_backbone_layers=trainable_backbone_layers, **extra)
                 torch.save(state, out / "last.pt")
                 if ema is not None:
-                    torch.save(checkpoint_dict(ema.average, model_cfg, iteration=it, history=history,
+                    # the average's own validation as `val`, where export reads the operating threshold
+                    ema_history = [{**{k: v for k, v in h.items() if k not in ("val", "val_ema")},
+                                    **({"val": h["val_ema"]} if "val_ema" in h else {})} for h in history]
+                    torch.save(checkpoint_dict(ema.average, model_cfg, iteration=it, history=ema_history,
                                                train=asdict(train_cfg), ema_decay=ema.decay, ema_steps=ema.steps,
                                                trainable_backbone_layers=trainable_backbone_layers),
                                out / "last_ema.pt")
