@@ -329,6 +329,7 @@ def test_weight_average_follows_its_rule_and_leaves_training_alone(overfit, tmp_
     for bad in (1.0, -0.1, True, "0.9"):
         with pytest.raises(ValueError, match="ema"):
             TrainConfig(ema=bad)
+    assert TrainConfig(ema=np.float32(0.5)).ema == 0.5
 
     # In training: the weights, and so last.pt, do not depend on the average; the average differs from
     # them, is validated beside them and loads like any checkpoint.
@@ -349,23 +350,53 @@ def test_weight_average_follows_its_rule_and_leaves_training_alone(overfit, tmp_
     assert {"AP50", "F1"} <= last["val_ema"].keys() and {"AP50", "F1"} <= last["val"].keys()
     # last_ema.pt carries the average's validation as `val`, where export reads the operating threshold
     assert [h.get("val") for h in ck["history"]] == [h.get("val_ema") for h in summary["history"]]
+
+
+def test_average_history_puts_the_averages_validation_where_export_reads_it():
+    from pestloc.learn.ema import average_history
+
+    history = [{"epoch": 1, "loss": 0.5},                                           # not validated
+               {"epoch": 2, "val": {"score_threshold": 0.9}},                        # validated before the average
+               {"epoch": 3, "val": {"score_threshold": 0.9}, "val_ema": {"score_threshold": 0.7}}]
+    assert average_history(history) == [{"epoch": 1, "loss": 0.5}, {"epoch": 2},
+                                         {"epoch": 3, "val": {"score_threshold": 0.7}}]
+    assert history[2]["val"] == {"score_threshold": 0.9}                            # the run's own is left alone
     log = [json.loads(line) for line in (tmp_path / "0.9" / "train_log.jsonl").read_text().splitlines()]
     assert all("val_ema" in r for r in log if r.get("event") == "epoch")
 
 
-def test_weight_average_resumes_from_the_checkpoint(overfit, tmp_path):
+def test_weight_average_resumes_from_the_checkpoint(overfit, tmp_path, monkeypatch):
     # Two iterations, then two more from last.pt: the average goes on from the checkpoint's, step count and all.
+    from dataclasses import replace
+
+    from pestloc.learn.ema import WeightAverage
+
     ds, _, _ = overfit
     cfg = TrainConfig(epochs=200, batch_size=2, optimizer="adamw", lr=2e-3, threads=2, seed=0, ema=0.9,
                       augment=False, max_iters=2)
     train(ds, None, tmp_path / "a", train_cfg=cfg, progress=False, log=lambda s: None)
-    first = load_checkpoint(tmp_path / "a" / "last_ema.pt")[2]["state_dict"]
-    from dataclasses import replace
+    saved = torch.load(tmp_path / "a" / "last.pt", weights_only=False)["ema"]
+    assert saved["steps"] == 2
+    weights = load_checkpoint(tmp_path / "a" / "last.pt")[2]["state_dict"]
+    assert any(not torch.equal(saved["state_dict"][k], weights[k]) for k in weights if weights[k].is_floating_point())
+    seen = []
+    update = WeightAverage.update
+
+    def spy(self, model):
+        if not seen:                                   # the average the resumed run starts from
+            seen.append(({k: v.clone() for k, v in self.average.state_dict().items()}, self.steps))
+        update(self, model)
+
+    monkeypatch.setattr(WeightAverage, "update", spy)
     train(ds, None, tmp_path / "a", train_cfg=replace(cfg, max_iters=4), resume=tmp_path / "a" / "last.pt",
           progress=False, log=lambda s: None)
-    ck = load_checkpoint(tmp_path / "a" / "last_ema.pt")[2]
-    assert ck["ema_steps"] == 4
-    assert any(not torch.equal(first[k], ck["state_dict"][k]) for k in first if first[k].is_floating_point())
+    start, steps = seen[0]
+    assert steps == 2 and all(torch.equal(start[k], saved["state_dict"][k]) for k in start)
+    assert load_checkpoint(tmp_path / "a" / "last_ema.pt")[2]["ema_steps"] == 4
+    # the average's own checkpoint is for export: resuming from it is refused
+    with pytest.raises(InputError, match="last.pt"):
+        train(ds, None, tmp_path / "b", train_cfg=replace(cfg, max_iters=6), resume=tmp_path / "a" / "last_ema.pt",
+              progress=False, log=lambda s: None)
 
 
 def test_cli_train_ema_flag(overfit, tmp_path, capsys):
@@ -380,6 +411,6 @@ def test_cli_train_ema_flag(overfit, tmp_path, capsys):
     start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
     assert start["train"]["ema"] == 0.99 and (out / "last_ema.pt").is_file()
     assert "last_val_ema" in capsys.readouterr().out
-    for value in ("1", "-0.5"):
+    for value in ("1", "1.5", "-0.5"):
         assert main(["train", str(root / "data"), "--out", str(tmp_path / "x"), "--ema", value]) == 2
-        assert "--ema" in capsys.readouterr().err
+        assert "--ema must be in [0, 1)" in capsys.readouterr().err

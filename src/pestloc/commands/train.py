@@ -74,8 +74,9 @@ def train(
     larva_crops_only: bool = typer.Option(False, "--paste-larva-crops-only",
                                           help="Same as --paste-proposal-share 0."),
     ema: float = typer.Option(0.0, "--ema", help="Also keep a moving average of the weights with this decay "
-                                                  "(0.999: about the last 1000 steps), validated beside them "
-                                                  "and written as last_ema.pt (0: off)."),
+                                                  "(0.999: the last 1000 steps, once past a ramp that keeps the "
+                                                  "first 9000 averaged over their last tenth), validated beside "
+                                                  "them and written as last_ema.pt for export (0: off)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the crop-based Mask R-CNN; validation mask AP after every epoch (or every --val-every)."""

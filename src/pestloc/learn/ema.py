@@ -5,10 +5,16 @@ After every optimiser step the average moves towards the current weights:
     avg <- d * avg + (1 - d) * w,    d = min(decay, (1 + n) / (10 + n))
 
 with ``n`` the number of steps averaged so far (the ramp keeps the random
-start from lingering in the average: after 10 steps ``d`` is about 0.5,
+start from lingering in the average: after 10 steps ``d`` is about 0.55,
 after 1000 about 0.99). Batch-norm running statistics are averaged the same
-way; integer buffers (batch norm's step counters) are copied. With
-``decay = 0.999`` the average spans about the last thousand steps.
+way; integer buffers (batch norm's step counters) are copied.
+
+How far back the average reaches: while the ramp is below ``decay`` (for
+0.999, the first 8990 steps) the weight of step ``k`` after ``N`` steps goes
+as ``(k / N) ** 8``, so the average's mean age is about ``N / 10`` steps,
+whatever ``decay``; only past that does ``decay`` set it (``1 / (1 - decay)``
+steps, 1000 for 0.999). In a run of 6820 steps any ``decay >= 0.9987`` gives
+the same average.
 
 The average only reads the model, so the trained weights, and so a
 recipe's ``last.pt``, are the same with it or without it
@@ -18,6 +24,7 @@ recipe's ``last.pt``, are the same with it or without it
 from __future__ import annotations
 
 import copy
+import numbers
 
 import torch
 from torch import nn
@@ -25,7 +32,7 @@ from torch import nn
 
 def check_decay(decay: float) -> float:
     """`decay` as a float, which must lie in [0, 1); 0 means no average."""
-    if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not 0.0 <= float(decay) < 1.0:
+    if isinstance(decay, bool) or not isinstance(decay, numbers.Real) or not 0.0 <= float(decay) < 1.0:
         raise ValueError(f"`ema` must be a number in [0, 1) (0: off), got {decay!r}")
     return float(decay)
 
@@ -65,3 +72,13 @@ class WeightAverage:
     def load_state_dict(self, state: dict) -> None:
         self.average.load_state_dict(state["state_dict"])
         self.steps = int(state["steps"])
+
+
+def average_history(history: list[dict]) -> list[dict]:
+    """A training history as the average's checkpoint keeps it: its own validation (``val_ema``) as ``val``.
+
+    `pestloc.learn.export` reads the operating threshold from the latest
+    ``val``; an epoch validated without the average keeps no ``val``.
+    """
+    return [{**{k: v for k, v in h.items() if k not in ("val", "val_ema")},
+             **({"val": h["val_ema"]} if "val_ema" in h else {})} for h in history]

@@ -44,7 +44,7 @@ from .augment import AugmentConfig, augment
 from .copy_paste import Donor, PasteConfig, check_share, donors_from, paste_larvae
 from .crops import ProposalConfig, layout_crops, propose
 from .data import CocoDataset, boxes_from_masks
-from .ema import WeightAverage, check_decay
+from .ema import WeightAverage, average_history, check_decay
 from .model import ModelConfig, TorchRunner, build_model, checkpoint_dict, load_checkpoint
 from .roi_pool import set_separable
 
@@ -266,6 +266,9 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
     start_it, best, history = 0, -1.0, []
     if resume is not None:
         model, model_cfg, ck = load_checkpoint(resume)
+        if "ema_decay" in ck:
+            raise InputError(f"{resume} holds a weight average (last_ema.pt), which is for export: "
+                             "resume from the run's last.pt")
         start_it, best, history = int(ck.get("iteration", 0)), float(ck.get("best_ap50", -1.0)), ck.get("history", [])
         rng = np.random.default_rng([train_cfg.seed, start_it])
     else:
@@ -280,6 +283,8 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
             ema.load_state_dict(ck["ema"])
         elif ck is not None:
             log("the checkpoint holds no weight average: it starts from the resumed weights")
+    elif ck is not None and "ema" in ck:
+        log("the checkpoint holds a weight average; without `ema` it is not carried on")
     sampler = CropSampler(train_set, model_cfg, proposals=ProposalConfig(rescue_cores=train_cfg.rescue_proposals),
                           augment_cfg=None if train_cfg.augment else AugmentConfig.identity(),
                           copy_paste=train_cfg.copy_paste,
@@ -357,10 +362,7 @@ def train(train_set: CocoDataset, val_set: CocoDataset | None, out_dir: str | Pa
                                         trainable_backbone_layers=trainable_backbone_layers, **extra)
                 torch.save(state, out / "last.pt")
                 if ema is not None:
-                    # the average's own validation as `val`, where export reads the operating threshold
-                    ema_history = [{**{k: v for k, v in h.items() if k not in ("val", "val_ema")},
-                                    **({"val": h["val_ema"]} if "val_ema" in h else {})} for h in history]
-                    torch.save(checkpoint_dict(ema.average, model_cfg, iteration=it, history=ema_history,
+                    torch.save(checkpoint_dict(ema.average, model_cfg, iteration=it, history=average_history(history),
                                                train=asdict(train_cfg), ema_decay=ema.decay, ema_steps=ema.steps,
                                                trainable_backbone_layers=trainable_backbone_layers),
                                out / "last_ema.pt")
