@@ -350,6 +350,8 @@ def test_weight_average_follows_its_rule_and_leaves_training_alone(overfit, tmp_
     assert {"AP50", "F1"} <= last["val_ema"].keys() and {"AP50", "F1"} <= last["val"].keys()
     # last_ema.pt carries the average's validation as `val`, where export reads the operating threshold
     assert [h.get("val") for h in ck["history"]] == [h.get("val_ema") for h in summary["history"]]
+    log = [json.loads(line) for line in (tmp_path / "0.9" / "train_log.jsonl").read_text().splitlines()]
+    assert all("val_ema" in r for r in log if r.get("event") == "epoch")
 
 
 def test_average_history_puts_the_averages_validation_where_export_reads_it():
@@ -361,8 +363,6 @@ def test_average_history_puts_the_averages_validation_where_export_reads_it():
     assert average_history(history) == [{"epoch": 1, "loss": 0.5}, {"epoch": 2},
                                          {"epoch": 3, "val": {"score_threshold": 0.7}}]
     assert history[2]["val"] == {"score_threshold": 0.9}                            # the run's own is left alone
-    log = [json.loads(line) for line in (tmp_path / "0.9" / "train_log.jsonl").read_text().splitlines()]
-    assert all("val_ema" in r for r in log if r.get("event") == "epoch")
 
 
 def test_weight_average_resumes_from_the_checkpoint(overfit, tmp_path, monkeypatch):
