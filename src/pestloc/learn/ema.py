@@ -16,8 +16,8 @@ whatever ``decay``; only past that does ``decay`` set it (``1 / (1 - decay)``
 steps, 1000 for 0.999). In a run of 6820 steps any ``decay >= 0.9987`` gives
 the same average.
 
-The average only reads the model, so the trained weights, and so a
-recipe's ``last.pt``, are the same with it or without it
+The average only reads the model, so the trained weights (those in a
+recipe's ``last.pt``) are the same with it or without it
 (``tests/test_maskrcnn_train.py``).
 """
 
