@@ -20,8 +20,11 @@ the continuation check (``LocatorConfig.continuation_check``, off by default;
 and with ``--maskrcnn``, with and without growing its box-cut mask ends, and
 with the continuation check). ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
-so that timings on a loaded machine compare. Tuning used seeds 0-39;
-report on 1000+.
+so that timings on a loaded machine compare. ``nir-acc`` is `nir` with the
+shipped learned acceptance in place of its hand-set appearance thresholds
+(``NirConfig(acceptance=shipped_acceptance())``, opt-in). Tuning used seeds
+0-39 (the learned acceptance: generator seeds 5000-5159, 6000-6031 and
+7000-7059); report on 1000+.
 """
 
 from __future__ import annotations
@@ -143,7 +146,11 @@ def main() -> None:
     from pestloc.synthetic import PRESETS, default_calibration, make_scene
 
     cal = default_calibration(rng=0)
-    segs = {"otsu": OtsuSegmenter(), "nir": NirSegmenter(scale=ScaleHint(cal.left.fx, (400.0, 600.0)))}
+    from pestloc.segmentation.acceptance import shipped_acceptance
+    from pestloc.segmentation.nir import NirConfig
+    hint = ScaleHint(cal.left.fx, (400.0, 600.0))
+    segs = {"otsu": OtsuSegmenter(), "nir": NirSegmenter(scale=hint),
+            "nir-acc": NirSegmenter(NirConfig(acceptance=shipped_acceptance()), scale=hint)}  # learned acceptance
     if args.compare_nir is not None:
         import importlib.util
         import sys
@@ -208,7 +215,6 @@ def main() -> None:
         from pestloc.rectification import StereoRig
         from pestloc.results import to_result_dict
         from pestloc.synthetic import roi_calibration
-        from pestloc.segmentation.nir import NirConfig
         rig = StereoRig.from_calibration(roi_calibration(cal, roi))
         scenes = sets["default"]
         for hole in (False, True):
@@ -223,7 +229,9 @@ def main() -> None:
         loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), continuation_check=True))
         _print_3d("nir, continuation check on", scenes,
                   [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
-        untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
+        loc = Locator(rig, segmenter=segs["nir-acc"])
+        _print_3d("nir-acc (learned acceptance)", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
+        untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=hint)
         loc = Locator(rig, segmenter=untrimmed)
         _print_3d("nir, no shadow trim", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
         if "maskrcnn" in segs:

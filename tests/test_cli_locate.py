@@ -188,3 +188,33 @@ def test_locate_continuation_check_is_opt_in(tmp_path, data, monkeypatch):
     assert main(base + ["--continuation-check", "--out", str(tmp_path / "b.json")]) == 0
     n = len(json.loads((tmp_path / "b.json").read_text())["targets"])
     assert n >= 1 and len(asked) >= 1
+
+
+def test_locate_with_a_fitted_nir_acceptance_model(tmp_path, data, capsys):
+    """--nir-acceptance takes the shipped model or a `pestloc fit-nir` file, which decides what is kept."""
+    from dataclasses import replace
+
+    from pestloc.segmentation.acceptance import AcceptanceModel, shipped_acceptance
+    _, dirs = data
+    d = dirs[0]
+    base = ["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(d / "calib.json")]
+    assert main(base + ["--out", str(tmp_path / "a.json")]) == 0
+    n_default = len(json.loads((tmp_path / "a.json").read_text())["targets"])
+    assert n_default >= 1
+    strict = tmp_path / "strict.json"
+    replace(shipped_acceptance(), intercept=-1e3).save(strict)         # no candidate is a larva
+    assert main(base + ["--nir-acceptance", str(strict), "--out", str(tmp_path / "b.json")]) == 0
+    assert json.loads((tmp_path / "b.json").read_text())["targets"] == []
+    shipped = tmp_path / "shipped.json"
+    shipped_acceptance().save(shipped)
+    assert AcceptanceModel.load(shipped) == shipped_acceptance()
+    assert main(base + ["--nir-acceptance", str(shipped), "--out", str(tmp_path / "c.json")]) == 0
+    assert main(base + ["--nir-acceptance", "shipped", "--out", str(tmp_path / "f.json")]) == 0
+    c, f = (json.loads((tmp_path / n).read_text())["targets"] for n in ("c.json", "f.json"))
+    assert len(c) >= 1 and [t["mask_rle"] for t in c] == [t["mask_rle"] for t in f]
+    assert all(0 <= t["score"] <= 1 for t in c)
+    capsys.readouterr()
+    assert main(base + ["--nir-acceptance", str(tmp_path / "none.json"), "--out", str(tmp_path / "d.json")]) == 2
+    _one_line_error(capsys, "none.json")
+    assert main(base + ["--segmenter", "otsu", "--nir-acceptance", str(shipped), "--out", str(tmp_path / "e.json")]) == 2
+    _one_line_error(capsys, "--nir-acceptance")

@@ -238,6 +238,21 @@ def test_median_is_numpys_bit_for_bit():
         assert _median(v) == np.median(v) and _median(v).dtype == np.float32
 
 
+def test_percentile_is_numpys_bit_for_bit():
+    from pestloc.segmentation.nir import _percentile
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 10, 11, 257, 2522):
+        for dtype in (np.float32, np.float64, np.uint8):
+            v = (rng.random(n) * 255).astype(dtype)
+            v[: n // 3] = v[0]                            # ties
+            for q in (0, 10, 50, 75, 90, 100):
+                want = np.percentile(v, q)
+                got = _percentile(v.copy(), q)
+                assert got == want and np.asarray(got).dtype == np.asarray(want).dtype, (n, dtype, q)
+    v = np.array([1.0, np.nan, 3.0, 2.0], np.float32)
+    assert np.isnan(_percentile(v, 25)) and np.isnan(np.percentile(v, 25))   # a NaN anywhere: NaN, as numpy
+
+
 def test_window_of_a_component_gives_the_full_array_features():
     # `_component_mask` and `_features` work on a window around one label; the result must equal
     # closing, filling and measuring on the whole array (as before the windows)

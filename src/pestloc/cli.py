@@ -16,7 +16,8 @@ import typer
 from . import __version__
 from .errors import PestLocError
 
-_COMMANDS = ("calibrate", "synth", "locate", "demo", "evaluate", "bench", "dataset", "train", "export")
+_COMMANDS = ("calibrate", "synth", "locate", "demo", "evaluate", "bench", "dataset", "train", "export",
+             "fit_nir")
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Locate caterpillars in calibrated stereo pairs: 3D laser strike points in mm.")

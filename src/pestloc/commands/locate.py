@@ -21,12 +21,14 @@ def register(app: typer.Typer) -> None:
 
 
 def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
-                  centroid_search: bool = False, continuation_check: bool = False):
+                  centroid_search: bool = False, continuation_check: bool = False, nir_acceptance: str | None = None):
     from ..pipeline import Locator, LocatorConfig
     from ..rectification import StereoRig
     from ..segmentation import available
     if segmenter not in available():
         raise InputError(f"--segmenter must be one of {sorted(available())}, got {segmenter!r}")
+    if nir_acceptance is not None and segmenter != "nir":
+        raise InputError(f"--nir-acceptance is for --segmenter nir, not {segmenter}")
     rig = StereoRig.from_calibration(io.read_calibration(calib))
     try:
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
@@ -37,6 +39,12 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         raise InputError(str(e)) from None
     robot = io.read_extrinsics(extrinsics) if extrinsics else None
     seg = "nir" if segmenter == "truth" else segmenter
+    if nir_acceptance is not None:
+        from ..segmentation.acceptance import AcceptanceModel, shipped_acceptance
+        from ..segmentation.base import ScaleHint
+        from ..segmentation.nir import NirConfig, NirSegmenter
+        model = shipped_acceptance() if nir_acceptance == "shipped" else AcceptanceModel.load(nir_acceptance)
+        seg = NirSegmenter(NirConfig(acceptance=model), scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
     return Locator(rig, segmenter=seg, config=cfg, robot_from_camera=robot), segmenter == "truth"
 
 
@@ -83,10 +91,14 @@ def locate(
         False, "--continuation-check",
         help="Do not fire where the image shows the body going on past its mask's end (flag occluded): "
              "fewer wrong shots, fewer shots (docs/pipeline.md)."),
+    nir_acceptance: str = typer.Option(
+        None, "--nir-acceptance",
+        help="Accept nir candidates by a learned model instead of the hand-set thresholds: 'shipped' (fitted "
+             "on generator scenes) or a `pestloc fit-nir` JSON (docs/segmentation.md)."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
-                                   centroid_search, continuation_check)
+                                   centroid_search, continuation_check, nir_acceptance)
     lp, rp = Path(left), Path(right)
     many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
     if not many:

@@ -74,6 +74,7 @@ class CrossingConfig:
 
 
 _RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.float32)
+_ROW3 = np.ones((1, 3), np.uint8)
 _N8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
@@ -150,9 +151,12 @@ def split_crossing(mask: NDArray[np.bool_], config: CrossingConfig = CrossingCon
     if not mask.any():
         return None
     cfg = config
-    pts_all = cv2.findNonZero(mask.view(np.uint8) if mask.flags.c_contiguous else mask.astype(np.uint8))
-    hull = cv2.contourArea(cv2.convexHull(pts_all))
-    if hull > 0 and float(len(pts_all)) / hull > cfg.max_solidity:
+    m8 = mask.view(np.uint8) if mask.flags.c_contiguous else mask.astype(np.uint8)
+    # a pixel between two mask pixels of its row is no vertex of the hull: the hull of the others is
+    # the same polygon, found from a few points per row instead of every pixel
+    rim = cv2.subtract(m8, cv2.erode(m8, _ROW3, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+    hull = cv2.contourArea(cv2.convexHull(cv2.findNonZero(rim)))
+    if hull > 0 and float(cv2.countNonZero(m8)) / hull > cfg.max_solidity:
         return None                                   # a convex-ish region: one body (cheap test first)
     skel = thin(mask)
     s8 = skel.view(np.uint8)

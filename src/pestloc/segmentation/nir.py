@@ -55,6 +55,7 @@ an area filter. See docs/segmentation.md for the measured numbers.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields, replace
 from functools import lru_cache
 
@@ -63,6 +64,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..types import Instance
+from .acceptance import AcceptanceModel
 from .base import ScaleHint, instances_from_labels, to_grey
 from .crossing import CrossingConfig, split_crossing
 from .shadow import ShadowTrimConfig, trim_cast_shadow
@@ -125,6 +127,9 @@ class NirConfig:
     min_edge_sharpness: float = 0.19      # boundary gradient / contrast (shadows are soft)
     shadow_trim: ShadowTrimConfig | None = field(default_factory=ShadowTrimConfig)  # accepted masks lose
                                           # the larva's cast shadow (segmentation/shadow.py); None: off
+    acceptance: AcceptanceModel | None = None  # a learned acceptance of shape-passing candidates in place of
+                                          # the appearance thresholds above (segmentation/acceptance.py;
+                                          # opt-in: `shipped_acceptance()` or a `pestloc fit-nir` model)
     scale: ScaleHint = field(default_factory=ScaleHint)
 
     def __post_init__(self) -> None:
@@ -147,6 +152,8 @@ class NirConfig:
                 raise ValueError(f"`{f.name}` must be (low, high) with 0 < low < high, got {v}")
         if self.crossing is not None and not isinstance(self.crossing, CrossingConfig):
             raise TypeError(f"`crossing` must be a CrossingConfig or None, got {type(self.crossing).__name__}")
+        if self.acceptance is not None and not isinstance(self.acceptance, AcceptanceModel):
+            raise TypeError(f"`acceptance` must be an AcceptanceModel or None, got {type(self.acceptance).__name__}")
         if self.shadow_trim is not None and not isinstance(self.shadow_trim, ShadowTrimConfig):
             raise TypeError(f"`shadow_trim` must be a ShadowTrimConfig or None, got {type(self.shadow_trim).__name__}")
         if not (self.split_step > 1 and self.split_steps >= 0 and 0 < self.touch_width_ratio <= 1):
@@ -182,6 +189,7 @@ class NirSegmenter:
             cfg = replace(cfg, scale=scale)
         self.config = cfg
         self.keep_all = keep_all
+        self._collect = False                         # `candidates`: every shape-passing piece, trimmed
         self.last_features: list[dict] = []
         self.last_prefilter: list[dict] = []
         k = int(round(cfg.background_kernel_mm * cfg.scale.focal_px / cfg.scale.depth_range_mm[0]
@@ -189,6 +197,22 @@ class NirSegmenter:
         self._bg_kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
 
     # ------------------------------------------------------------ public
+    def candidates(self, image: NDArray[np.uint8]) -> list[tuple[Instance, dict]]:
+        """Every refined candidate that passes the shape filters, accepted or not, with its features.
+
+        The candidates are those that `segment` decides on (the same seeds
+        and pieces); each mask is cast-shadow trimmed as an accepted one
+        would be, and ``features["ok"]`` tells whether `segment` accepts it.
+        This is the training data of `pestloc.segmentation.acceptance`.
+        """
+        self._collect = True
+        try:
+            out = self.segment(image)
+        finally:
+            self._collect = False
+        return [(inst, ft) for inst, ft in zip(out, self.last_features)
+                if not ft.get("shape_only") and self._shape_ok(ft)]
+
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
         """Larva instances of one ``(H, W)`` grey (or BGR) uint8 image, as mask crops."""
         grey = check_image(image)
@@ -201,7 +225,7 @@ class NirSegmenter:
                                                 interpolation=cv2.INTER_AREA)
         sm = cv2.GaussianBlur(small, (0, 0), max(cfg.blur_sigma_px * ds, 0.5))
         bg = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, self._bg_kernel)
-        leaf = float(np.percentile(sm[::4, ::4], 90))
+        leaf = float(_percentile(sm[::4, ::4].ravel(), 90))
         floor = max(cfg.background_floor_dn, cfg.min_background * leaf)
         # relative darkness in 1/255 steps, uint8, with OpenCV's saturating arithmetic; 0 where
         # bg < floor (bg is an integer, so bg >= floor is bg >= ceil(floor))
@@ -314,7 +338,7 @@ class NirSegmenter:
         if crop is None:
             return []
         (X0, Y0), s, bgu, d, seed = crop
-        level = float(np.percentile(d[seed], 75))
+        level = float(_percentile(d[seed], 75))
         first: list = []
         for frac in cfg.refine_fractions:
             t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio, t_min)
@@ -340,8 +364,8 @@ class NirSegmenter:
                 if not first:
                     first = found
                 if any(f["ok"] for _, f in found):
-                    return found if self.keep_all else [r for r in found if r[1]["ok"]]
-        return first if self.keep_all else []
+                    return found if self.keep_all or self._collect else [r for r in found if r[1]["ok"]]
+        return first if self.keep_all or self._collect else []
 
     def _crop(self, grey, bg, box, seed_lr, floor):
         """Full-resolution arrays of a low-res seed's box, padded by half the widest body.
@@ -416,11 +440,14 @@ class NirSegmenter:
             feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok,
                              pre if part is mask else None)     # the unsplit mask: reuse its distances
             feat["ok"] = self._accept(feat)
-            if feat["ok"] and cfg.shadow_trim is not None:
+            trim = feat["ok"] or self._collect and not feat.get("shape_only") and self._shape_ok(feat)
+            if trim and cfg.shadow_trim is not None:
                 part, trim = trim_cast_shadow(part, d, cfg.shadow_trim)
                 feat["shadow_trim"] = trim
             xx0, yy0, ww, hh = cv2.boundingRect(part.view(np.uint8))
-            score = float(np.clip((feat["level"] - 0.3) / 0.4, 0.0, 1.0))
+            score = feat.get("acceptance")          # the learned probability, else the darkness level's
+            if score is None:
+                score = float(np.clip((feat["level"] - 0.3) / 0.4, 0.0, 1.0))
             out.append((Instance(part[yy0:yy0 + hh, xx0:xx0 + ww].copy(), (xy[0] + xx0, xy[1] + yy0), score),
                         feat))
         return out
@@ -505,25 +532,47 @@ class NirSegmenter:
         return all(self._shape_checks(ft).values())
 
     def _accept(self, ft: dict) -> bool:
-        """Shape filters, then the appearance filters (module doc)."""
+        """Shape filters, then the learned acceptance (or the appearance filters; module doc)."""
         return not self.failed_filters(ft)
 
+    def _acceptance(self, ft: dict) -> float:
+        """The learned larva probability of a shape-passing candidate (kept in ``ft["acceptance"]``)."""
+        if "acceptance" not in ft:
+            ft["acceptance"] = self.config.acceptance.score(ft, self.config.scale)
+        return ft["acceptance"]
+
+    def cascade_accepts(self, ft: dict) -> bool:
+        """Whether the hand-set rule (shape and appearance thresholds, no learned model) accepts `ft`."""
+        return (not ft.get("shape_only") and self._shape_ok(ft)
+                and all(self._appearance_checks(ft).values()))
+
     def failed_filters(self, ft: dict) -> list[str]:
-        """Names of the filters that features `ft` fail (empty: accepted); for diagnostics."""
+        """Names of the filters that features `ft` fail (empty: accepted); for diagnostics.
+
+        With a learned model (``config.acceptance``) a shape-passing
+        candidate below its threshold fails ``"acceptance"``.
+        """
         cfg = self.config
         checks = self._shape_checks(ft)
         if not ft.get("shape_only"):
-            checks.update({
-                "median_darkness": ft["median_darkness"] <= cfg.max_median_darkness,
+            if cfg.acceptance is None:
+                checks.update(self._appearance_checks(ft))
+            elif all(checks.values()):
+                checks["acceptance"] = self._acceptance(ft) >= cfg.acceptance.threshold
+        bad = [k for k, v in checks.items() if not v]
+        return bad or (["appearance_skipped"] if ft.get("shape_only") else [])
+
+    def _appearance_checks(self, ft: dict) -> dict[str, bool]:
+        """The hand-set appearance filters (module doc), by name."""
+        cfg = self.config
+        return {"median_darkness": ft["median_darkness"] <= cfg.max_median_darkness,
                 "darkness_std": (ft["darkness_std"] >= cfg.min_darkness_std
                                  or (ft["shading"] >= cfg.min_shading
                                      and ft["darkness_std"] >= cfg.min_darkness_std_shaded)),
                 "texture": ft["texture"] >= cfg.min_texture,
                 "body_cue": ft["shading"] >= cfg.cue_min_shading or ft["texture"] >= cfg.cue_min_texture,
                 "width_cv": ft["width_cv"] <= cfg.max_width_cv,
-                "edge_sharpness": ft["edge_sharpness"] >= cfg.min_edge_sharpness})
-        bad = [k for k, v in checks.items() if not v]
-        return bad or (["appearance_skipped"] if ft.get("shape_only") else [])
+                "edge_sharpness": ft["edge_sharpness"] >= cfg.min_edge_sharpness}
 
 
 def _components(mask01: NDArray[np.uint8], values: NDArray[np.uint8]):
@@ -569,6 +618,30 @@ def _median(v: NDArray[np.float32]) -> np.float32:
         return np.partition(v, k)[k]
     p = np.partition(v, (k - 1, k))
     return (p[k - 1] + p[k]) * np.float32(0.5)      # np.mean of two float32: their float32 sum, halved
+
+
+def _percentile(v: NDArray, q: float):
+    """``np.percentile(v, q)`` (its default, linear method) of a 1-D float or integer array, bit for bit.
+
+    NumPy's own spends most of its time on bookkeeping for the general
+    case; this one partitions and interpolates exactly as it does.
+    """
+    n = v.size
+    if n == 0 or not 0 <= q <= 100 or v.dtype.kind not in "fiu":
+        return np.percentile(v, q)                    # numpy's result or error
+    vi = (n - 1) * (q / 100)
+    lo = math.floor(vi)
+    hi = min(lo + 1, n - 1)
+    flt = v.dtype.kind == "f"
+    p = np.partition(v, sorted({lo, hi, n - 1}) if flt else sorted({lo, hi}))
+    if flt and np.isnan(p[-1]):                       # NaNs sort last: numpy's NaN
+        return np.percentile(v, q)
+    a, b = p[lo], p[hi]
+    g = vi - lo                                       # a weak Python float, as in numpy's `_lerp`
+    if not flt:
+        a, b = float(a), float(b)
+    d = b - a
+    return a + d * g if g < 0.5 else b - d * (1 - g)
 
 
 @lru_cache(maxsize=64)

@@ -1,0 +1,254 @@
+"""A learned acceptance rule for `nir` candidates: which refined candidates are larvae.
+
+The hand-set rule of `NirSegmenter` is a cascade of thresholds, one per
+feature (docs/segmentation.md). Its features separate larvae from the
+generator's distractors only together: a larva in a cast shadow is as flat as
+soil seen through a hole, but its width is regular and its edge sharp.
+`AcceptanceModel` is an L2-regularised logistic regression over the same
+features and their pairwise products, fitted on labelled scenes (a candidate
+is a larva when its mask has IoU >= 0.5 with a true one); `NirSegmenter`
+accepts a candidate that passes the physical shape filters (area, width,
+length, elongation, darkness level) when the model's probability reaches its
+``threshold``. The probability is also the instance's score.
+
+Features (`BASE_FEATURES`), per candidate: log area (mm²) and log width (mm)
+at the middle of the depth range, log elongation, darkness level, median
+darkness, darkness spread, log texture, edge sharpness, width variation and
+shading. Lengths are converted to millimetres with the focal length, so a
+model fitted for one camera carries over to another focal length.
+
+`fit_acceptance` fits one (SciPy's L-BFGS-B on the exact loss and gradient);
+`candidate_rows` labels a segmenter's candidates against true masks, and
+`pestloc fit-nir` does both from COCO files (docs/segmentation.md). The model
+shipped in ``pestloc/data/nir_acceptance.json`` was fitted on generator
+scenes; its ``meta`` says how.
+
+>>> import numpy as np
+>>> rng = np.random.default_rng(0)
+>>> X = rng.normal(size=(400, len(BASE_FEATURES)))
+>>> y = (X[:, 3] + 0.5 * X[:, 4] > 0)
+>>> m = fit_acceptance(X, y, threshold=0.5)
+>>> float(np.mean((m.probability(X) >= 0.5) == y)) > 0.95
+True
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize
+
+from ..errors import InputError
+from .base import ScaleHint
+
+BASE_FEATURES = ("log_area_mm2", "log_width_mm", "log_elongation", "level", "median_darkness",
+                 "darkness_std", "log_texture", "edge_sharpness", "width_cv", "shading")
+_FORMAT = "pestloc.nir_acceptance/1"
+_TEXTURE_FLOOR = 1e-3
+
+
+def base_features(features: list[dict], scale: ScaleHint) -> NDArray[np.float64]:
+    """``(N, 10)`` `BASE_FEATURES` of `NirSegmenter` feature dicts (with appearance features)."""
+    mm_per_px = 0.5 * (scale.depth_range_mm[0] + scale.depth_range_mm[1]) / scale.focal_px
+    rows = [[np.log(max(f["area_px"], 1.0) * mm_per_px ** 2), np.log(max(f["width_px"], 1e-3) * mm_per_px),
+             np.log(max(f["elongation"], 1e-3)), f["level"], f["median_darkness"], f["darkness_std"],
+             np.log(max(f["texture"], 0.0) + _TEXTURE_FLOOR), f["edge_sharpness"], f["width_cv"], f["shading"]]
+            for f in features]
+    return np.asarray(rows, np.float64).reshape(-1, len(BASE_FEATURES))
+
+
+def _expand(Bs: NDArray[np.float64], degree: int) -> NDArray[np.float64]:
+    """Standardised base features, and for degree 2 their pairwise products (squares included)."""
+    if degree == 1:
+        return Bs
+    iu = np.triu_indices(Bs.shape[1])
+    return np.column_stack([Bs, (Bs[:, :, None] * Bs[:, None, :])[:, iu[0], iu[1]]])
+
+
+@dataclass(frozen=True)
+class AcceptanceModel:
+    """Logistic regression over `BASE_FEATURES` (standardised) and, for ``degree`` 2, their products.
+
+    ``probability(B) = sigmoid(((expand((B - base_mean) / base_std) - mean) / std) @ coef + intercept)``.
+    """
+
+    base_mean: tuple[float, ...]
+    base_std: tuple[float, ...]
+    mean: tuple[float, ...]
+    std: tuple[float, ...]
+    coef: tuple[float, ...]
+    intercept: float
+    threshold: float = 0.7
+    degree: int = 2
+    meta: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        nb = len(BASE_FEATURES)
+        n = nb if self.degree == 1 else nb + nb * (nb + 1) // 2
+        if self.degree not in (1, 2):
+            raise ValueError(f"`degree` must be 1 or 2, got {self.degree}")
+        if len(self.base_mean) != nb or len(self.base_std) != nb:
+            raise ValueError(f"`base_mean` and `base_std` need {nb} values")
+        if not (len(self.mean) == len(self.std) == len(self.coef) == n):
+            raise ValueError(f"`mean`, `std` and `coef` need {n} values for degree {self.degree}")
+        vals = np.array([*self.base_mean, *self.base_std, *self.mean, *self.std, *self.coef, self.intercept])
+        if not np.all(np.isfinite(vals)) or min(self.base_std) <= 0 or min(self.std) <= 0:
+            raise ValueError("model values must be finite, with positive spreads")
+        if not 0 < self.threshold < 1:
+            raise ValueError(f"`threshold` must be in (0, 1), got {self.threshold}")
+
+    def probability(self, B: NDArray) -> NDArray[np.float64]:
+        """Larva probability of each row of base features ``(N, 10)``."""
+        B = np.asarray(B, np.float64).reshape(-1, len(BASE_FEATURES))
+        Q = _expand((B - self.base_mean) / np.asarray(self.base_std), self.degree)
+        t = ((Q - self.mean) / np.asarray(self.std)) @ np.asarray(self.coef) + self.intercept
+        return 0.5 * (1.0 + np.tanh(0.5 * t))          # the sigmoid, without overflow
+
+    def score(self, feature: dict, scale: ScaleHint) -> float:
+        """Larva probability of one candidate's feature dict."""
+        return float(self.probability(base_features([feature], scale))[0])
+
+    # ---------------------------------------------------------------- I/O
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": _FORMAT, "features": list(BASE_FEATURES), "degree": self.degree,
+                "threshold": self.threshold, "base_mean": list(self.base_mean), "base_std": list(self.base_std),
+                "mean": list(self.mean), "std": list(self.std), "coef": list(self.coef),
+                "intercept": self.intercept, "meta": self.meta}
+
+    @classmethod
+    def from_dict(cls, d: Any, *, name: str = "acceptance model") -> AcceptanceModel:
+        if not isinstance(d, dict) or d.get("format") != _FORMAT:
+            raise InputError(f"{name}: not a pestloc nir acceptance model (format {_FORMAT!r})")
+        if d.get("features") != list(BASE_FEATURES):
+            raise InputError(f"{name}: features {d.get('features')} differ from this version's {list(BASE_FEATURES)}")
+        try:
+            return cls(tuple(map(float, d["base_mean"])), tuple(map(float, d["base_std"])),
+                       tuple(map(float, d["mean"])), tuple(map(float, d["std"])), tuple(map(float, d["coef"])),
+                       float(d["intercept"]), float(d["threshold"]), int(d["degree"]), dict(d.get("meta") or {}))
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(f"{name}: malformed model ({type(e).__name__}: {e})") from None
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> AcceptanceModel:
+        """Read a model written by `save` (InputError, one line, when it cannot be used)."""
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{p}: no such acceptance model file") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise InputError(f"{p}: unreadable acceptance model ({type(e).__name__})") from None
+        return cls.from_dict(d, name=str(p))
+
+
+@lru_cache(maxsize=1)
+def shipped_acceptance() -> AcceptanceModel:
+    """The model that ships with pestloc (fitted on generator scenes; its ``meta`` says how)."""
+    text = resources.files("pestloc").joinpath("data/nir_acceptance.json").read_text()
+    return AcceptanceModel.from_dict(json.loads(text), name="pestloc/data/nir_acceptance.json")
+
+
+def fit_acceptance(B: NDArray, labels: NDArray, *, degree: int = 2, lam: float = 3e-4,
+                   threshold: float = 0.7, meta: dict | None = None) -> AcceptanceModel:
+    """Fit an `AcceptanceModel` to base features ``(N, 10)`` and bool labels (larva or not).
+
+    Minimises the mean logistic loss plus ``lam`` times the squared norm of
+    the coefficients (the intercept is not penalised), on standardised
+    features.
+    """
+    B = np.asarray(B, np.float64).reshape(-1, len(BASE_FEATURES))
+    y = np.asarray(labels, bool).ravel().astype(np.float64)
+    if len(y) != len(B):
+        raise ValueError(f"{len(B)} feature rows but {len(y)} labels")
+    if not np.all(np.isfinite(B)):
+        raise ValueError("features must be finite")
+    if y.min(initial=1.0) == y.max(initial=0.0):
+        raise ValueError("need both larvae and non-larvae among the candidates to fit a model")
+    if not lam > 0:
+        raise ValueError(f"`lam` must be > 0, got {lam}")
+    bm, bs = B.mean(axis=0), B.std(axis=0)
+    bs = np.where(bs > 1e-12, bs, 1.0)
+    Q = _expand((B - bm) / bs, degree)
+    qm, qs = Q.mean(axis=0), Q.std(axis=0)
+    qs = np.where(qs > 1e-12, qs, 1.0)
+    A = (Q - qm) / qs
+    n = len(y)
+
+    def loss(w):
+        t = A @ w[:-1] + w[-1]
+        p = 0.5 * (1.0 + np.tanh(0.5 * t))
+        value = np.mean(np.logaddexp(0.0, t) - y * t) + lam * np.dot(w[:-1], w[:-1])
+        g = np.append(A.T @ (p - y) / n + 2.0 * lam * w[:-1], np.mean(p - y))
+        return value, g
+
+    res = minimize(loss, np.zeros(A.shape[1] + 1), jac=True, method="L-BFGS-B", options={"maxiter": 2000})
+    w = res.x
+    return AcceptanceModel(tuple(bm), tuple(bs), tuple(qm), tuple(qs), tuple(w[:-1]), float(w[-1]),
+                           threshold, degree, dict(meta or {}))
+
+
+def candidate_rows(segmenter, image: NDArray[np.uint8], masks: NDArray[np.bool_], *, min_iou: float = 0.5):
+    """Label a `NirSegmenter`'s candidates of one image against its true masks.
+
+    Returns ``(B, labels, best_iou, cascade)``: base features ``(N, 10)`` of
+    every candidate that passes the shape filters, whether it matches a true
+    mask (IoU >= `min_iou`, its mask cast-shadow trimmed as an accepted one
+    would be), its best IoU, and whether the hand-set rule accepts it.
+    ``masks`` is ``(n, H, W)`` bool (n may be 0: an empty frame).
+    """
+    cands = segmenter.candidates(image)
+    masks = np.asarray(masks, bool)
+    if masks.ndim != 3:
+        raise ValueError(f"`masks` must be (n, H, W), got shape {masks.shape}")
+    areas = masks.sum(axis=(1, 2))
+    ious = []
+    for inst, _ in cands:
+        x0, y0 = inst.offset_xy
+        h, w = inst.mask.shape
+        best = 0.0
+        if len(masks):
+            inter = masks[:, y0:y0 + h, x0:x0 + w][:, inst.mask].sum(axis=1)
+            iou = inter / np.maximum(areas + int(inst.mask.sum()) - inter, 1)
+            best = float(iou.max())
+        ious.append(best)
+    feats = [f for _, f in cands]
+    B = base_features(feats, segmenter.config.scale)
+    ious = np.asarray(ious, np.float64)
+    cascade = np.array([segmenter.cascade_accepts(f) for f in feats], bool)
+    return B, ious >= min_iou, ious, cascade
+
+
+def cross_validate(B: NDArray, labels: NDArray, groups: NDArray, *, folds: int = 5, seed: int = 0,
+                   **fit_kwargs) -> NDArray[np.float64]:
+    """Out-of-fold larva probabilities: groups (source images) split into `folds`, seeded.
+
+    Each fold's rows are scored by a model fitted on the other folds
+    (`fit_acceptance` with ``fit_kwargs``); a fold whose other folds hold
+    only one class gets NaN.
+    """
+    B = np.asarray(B, np.float64)
+    y = np.asarray(labels, bool)
+    g = np.asarray(groups)
+    if not len(B) == len(y) == len(g):
+        raise ValueError(f"{len(B)} feature rows, {len(y)} labels and {len(g)} groups")
+    uniq = np.unique(g)
+    if not 2 <= folds <= len(uniq):
+        raise ValueError(f"`folds` must be in 2..{len(uniq)} (the number of groups), got {folds}")
+    order = np.random.default_rng(seed).permutation(len(uniq))
+    p = np.full(len(y), np.nan)
+    for part in np.array_split(uniq[order], folds):
+        test = np.isin(g, part)
+        train = ~test
+        if test.any() and y[train].any() and not y[train].all():
+            p[test] = fit_acceptance(B[train], y[train], **fit_kwargs).probability(B[test])
+    return p

@@ -1,0 +1,165 @@
+"""The learned acceptance of `nir` candidates: the model, its file, its fit, and `pestloc fit-nir`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pestloc.cli import main
+from pestloc.errors import InputError
+from pestloc.segmentation.acceptance import (BASE_FEATURES, AcceptanceModel, base_features, candidate_rows,
+                                             cross_validate, fit_acceptance, shipped_acceptance)
+from pestloc.segmentation.base import ScaleHint
+from pestloc.segmentation.nir import NirConfig, NirSegmenter
+from pestloc.synthetic import PRESETS, default_calibration, make_scene
+
+CAL = default_calibration(rng=0)
+SCALE = ScaleHint(CAL.left.fx, (400.0, 600.0))
+ROI = (1152, 768, 768, 512)
+
+
+def _toy(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    B = rng.normal(size=(n, len(BASE_FEATURES)))
+    y = B[:, 3] * B[:, 5] > 0.2                       # a product: only the quadratic model can draw it
+    return B, y
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=104, n_larvae=3, right=False)
+
+
+def test_quadratic_model_learns_a_product_the_linear_one_cannot():
+    B, y = _toy(600)
+    Bt, yt = _toy(1000, seed=1)
+    quad = fit_acceptance(B, y, degree=2, lam=1e-4, threshold=0.5)
+    lin = fit_acceptance(B, y, degree=1, lam=1e-4, threshold=0.5)
+    acc_q = np.mean((quad.probability(Bt) >= 0.5) == yt)
+    acc_l = np.mean((lin.probability(Bt) >= 0.5) == yt)
+    assert acc_q >= 0.9          # measured 0.95
+    assert acc_l <= 0.75         # measured 0.68, the share of the larger class
+    p = quad.probability(Bt)
+    assert np.all((p >= 0) & (p <= 1))
+
+
+def test_fit_rejects_bad_input():
+    B, y = _toy(50)
+    with pytest.raises(ValueError, match="labels"):
+        fit_acceptance(B, y[:-1])
+    with pytest.raises(ValueError, match="both"):
+        fit_acceptance(B, np.zeros(len(B), bool))
+    with pytest.raises(ValueError, match="finite"):
+        fit_acceptance(np.where(B > 2, np.nan, B), y)
+    with pytest.raises(ValueError, match="lam"):
+        fit_acceptance(B, y, lam=0.0)
+    with pytest.raises(ValueError, match="degree"):
+        fit_acceptance(B, y, degree=3)
+
+
+def test_model_file_round_trip_and_clear_errors(tmp_path):
+    B, y = _toy(80)
+    m = fit_acceptance(B, y, threshold=0.6, meta={"note": "toy"})
+    p = tmp_path / "m.json"
+    m.save(p)
+    back = AcceptanceModel.load(p)
+    assert back == m and back.meta == {"note": "toy"}
+    np.testing.assert_array_equal(back.probability(B), m.probability(B))
+    with pytest.raises(InputError, match="no such"):
+        AcceptanceModel.load(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(InputError, match="unreadable"):
+        AcceptanceModel.load(tmp_path / "bad.json")
+    d = m.to_dict()
+    for change, msg in (({"format": "other"}, "not a pestloc"), ({"features": ["a"]}, "features"),
+                        ({"coef": d["coef"][:-1]}, "malformed"), ({"threshold": 1.5}, "malformed"),
+                        ({"intercept": "x"}, "malformed")):
+        (tmp_path / "c.json").write_text(json.dumps({**d, **change}))
+        with pytest.raises(InputError, match=msg):
+            AcceptanceModel.load(tmp_path / "c.json")
+
+
+def test_shipped_model_is_opt_in():
+    m = shipped_acceptance()
+    assert NirConfig().acceptance is None                  # the hand-set thresholds stay the default
+    assert NirConfig(acceptance=m).acceptance == m
+    assert m.degree == 2 and m.threshold == 0.7
+    assert m.meta["report"]["cross_validated"]["f1"] > m.meta["report"]["hand_set_rule"]["f1"]
+    with pytest.raises(TypeError, match="AcceptanceModel"):
+        NirConfig(acceptance="model.json")
+
+
+def test_base_features_are_in_millimetres():
+    ft = dict(area_px=400.0, width_px=10.0, elongation=4.0, level=0.6, median_darkness=0.5, darkness_std=0.1,
+              texture=0.05, edge_sharpness=0.3, width_cv=0.1, shading=0.02)
+    a = base_features([ft], ScaleHint(2500.0, (400.0, 600.0)))[0]
+    b = base_features([dict(ft, area_px=1600.0, width_px=20.0)], ScaleHint(5000.0, (400.0, 600.0)))[0]
+    np.testing.assert_allclose(a, b)                   # twice the focal length, twice the pixels: same body
+    assert a[0] == pytest.approx(np.log(400.0 * 0.2 ** 2))   # 0.2 mm per px at 500 mm, fx 2500
+
+
+def test_cross_validation_is_seeded_and_keeps_groups_together():
+    B, y = _toy(200)
+    groups = np.repeat(np.arange(20), 10)
+    p = cross_validate(B, y, groups, folds=4, seed=0)
+    assert np.all(np.isfinite(p))
+    np.testing.assert_array_equal(p, cross_validate(B, y, groups, folds=4, seed=0))
+    assert not np.array_equal(p, cross_validate(B, y, groups, folds=4, seed=1))
+    # a group's rows are scored by one model that never saw them: flipping that group's labels
+    # changes no probability of that group
+    y2 = y.copy()
+    y2[groups == 3] = ~y2[groups == 3]
+    q = cross_validate(B, y2, groups, folds=20, seed=0)
+    r = cross_validate(B, y, groups, folds=20, seed=0)
+    np.testing.assert_array_equal(q[groups == 3], r[groups == 3])
+    assert not np.array_equal(q[groups != 3], r[groups != 3])
+    with pytest.raises(ValueError, match="folds"):
+        cross_validate(B, y, groups, folds=21)
+
+
+def test_candidates_are_what_segment_decides_on(scene):
+    seg = NirSegmenter(NirConfig(acceptance=shipped_acceptance()), scale=SCALE)
+    out = seg.segment(scene.left)
+    cands = seg.candidates(scene.left)
+    assert len(cands) >= len(out) >= 1
+    assert all(seg._shape_ok(f) and "acceptance" in f for _, f in cands)
+    acc = [(i.offset_xy, i.mask.tobytes()) for i, f in cands if f["ok"]]
+    assert acc == [(i.offset_xy, i.mask.tobytes()) for i in out]
+    assert all((f["acceptance"] >= 0.7) == f["ok"] for _, f in cands)
+    assert [i.score for i in out] == [f["acceptance"] for _, f in cands if f["ok"]]
+
+
+def test_candidate_rows_label_against_the_true_masks(scene):
+    seg = NirSegmenter(NirConfig(acceptance=None), scale=SCALE)
+    ids = [lv["id"] for lv in scene.gt["larvae"]]
+    masks = np.stack([scene.left_instances == i for i in ids])
+    B, y, iou, cascade = candidate_rows(seg, scene.left, masks)
+    assert B.shape == (len(y), len(BASE_FEATURES)) and np.all(np.isfinite(B))
+    assert y.sum() >= 2 and np.all((iou >= 0) & (iou <= 1)) and np.array_equal(y, iou >= 0.5)
+    # the hand-set rule's accepted candidates are exactly `segment`'s output (the default rule)
+    assert cascade.sum() == len(seg.segment(scene.left)) == len(NirSegmenter(scale=SCALE).segment(scene.left))
+    _, y0, iou0, _ = candidate_rows(seg, scene.left, np.zeros((0,) + scene.left.shape, bool))
+    assert not y0.any() and not iou0.any()
+    with pytest.raises(ValueError, match="n, H, W"):
+        candidate_rows(seg, scene.left, masks[0])
+
+
+def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
+    data = tmp_path / "synth"
+    assert main(["synth", "--out", str(data), "--scenes", "4", "--seed", "100", "--roi", *map(str, ROI),
+                 "--left-only", "--no-progress"]) == 0
+    out = tmp_path / "acc.json"
+    assert main(["fit-nir", str(data), "--out", str(out), "--folds", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "hand-set thresholds" in text and "learned, 2-fold CV" in text
+    m = AcceptanceModel.load(out)
+    rep = m.meta["report"]
+    assert rep["images"] == 4 and rep["larvae"] >= 4 and rep["hand_set_rule"]["tp"] >= 1
+    seg = NirSegmenter(NirConfig(acceptance=m), scale=SCALE)
+    sc = make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=100, n_larvae=None, right=False)
+    assert all(0 <= i.score <= 1 for i in seg.segment(sc.left))
+    assert main(["fit-nir", str(data), "--out", str(out), "--threshold", "1.5"]) == 2
+    assert main(["fit-nir", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+    assert "error:" in capsys.readouterr().err
