@@ -103,12 +103,16 @@ class AcceptanceModel:
             raise ValueError("model values must be finite, with positive spreads")
         if not 0 < self.threshold < 1:
             raise ValueError(f"`threshold` must be in (0, 1), got {self.threshold}")
+        # arrays for `probability`, made once: it runs for every shape-passing candidate
+        object.__setattr__(self, "_arrays", tuple(np.asarray(v, np.float64) for v in (
+            self.base_mean, self.base_std, self.mean, self.std, self.coef)))
 
     def probability(self, B: NDArray) -> NDArray[np.float64]:
         """Larva probability of each row of base features ``(N, 10)``."""
+        bm, bs, qm, qs, w = self._arrays
         B = np.asarray(B, np.float64).reshape(-1, len(BASE_FEATURES))
-        Q = _expand((B - self.base_mean) / np.asarray(self.base_std), self.degree)
-        t = ((Q - self.mean) / np.asarray(self.std)) @ np.asarray(self.coef) + self.intercept
+        Q = _expand((B - bm) / bs, self.degree)
+        t = ((Q - qm) / qs) @ w + self.intercept
         return 0.5 * (1.0 + np.tanh(0.5 * t))          # the sigmoid, without overflow
 
     def score(self, feature: dict, scale: ScaleHint) -> float:
