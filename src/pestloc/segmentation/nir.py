@@ -339,6 +339,8 @@ class NirSegmenter:
             return []
         (X0, Y0), s, bgu, d, seed = crop
         level = float(_percentile(d[seed], 75))
+        f, z1 = cfg.scale.focal_px, cfg.scale.depth_range_mm[1]
+        amin = cfg.area_mm2[0] * (f / z1) ** 2        # as in `_shape_checks`
         first: list = []
         for frac in cfg.refine_fractions:
             t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio, t_min)
@@ -358,6 +360,8 @@ class NirSegmenter:
                     if j not in masks:
                         masks[j] = self._component_mask(lab2, j)
                     (wx, wy), mask = masks[j]
+                    if not (self.keep_all or self._collect) and cv2.countNonZero(mask.view(np.uint8)) < amin:
+                        continue                      # every piece (a subset) would fail the area filter
                     win = (slice(wy, wy + mask.shape[0]), slice(wx, wx + mask.shape[1]))
                     found += self._pieces(mask, d[win], s[win], bgu[win], level, open_fraction,
                                           (X0 + wx, Y0 + wy))
