@@ -20,9 +20,9 @@ the continuation check (``LocatorConfig.continuation_check``, off by default;
 and with ``--maskrcnn``, with and without growing its box-cut mask ends, and
 with the continuation check). ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
-so that timings on a loaded machine compare. ``nir-acc`` is `nir` with the
-shipped learned acceptance in place of its hand-set appearance thresholds
-(``NirConfig(acceptance=shipped_acceptance())``, opt-in). Tuning used seeds
+so that timings on a loaded machine compare. ``nir-learned`` is `nir` with
+the shipped learned acceptance in place of its hand-set appearance thresholds
+(``--segmenter nir-learned``, opt-in). Tuning used seeds
 0-39 (the learned acceptance: generator seeds 5000-5159, 6000-6031 and
 7000-7059); report on 1000+.
 """
@@ -146,11 +146,10 @@ def main() -> None:
     from pestloc.synthetic import PRESETS, default_calibration, make_scene
 
     cal = default_calibration(rng=0)
-    from pestloc.segmentation.acceptance import shipped_acceptance
-    from pestloc.segmentation.nir import NirConfig
+    from pestloc.segmentation.nir import NirConfig, learned_nir
     hint = ScaleHint(cal.left.fx, (400.0, 600.0))
     segs = {"otsu": OtsuSegmenter(), "nir": NirSegmenter(scale=hint),
-            "nir-acc": NirSegmenter(NirConfig(acceptance=shipped_acceptance()), scale=hint)}  # learned acceptance
+            "nir-learned": learned_nir(scale=hint)}          # the learned acceptance (opt-in)
     if args.compare_nir is not None:
         import importlib.util
         import sys
@@ -176,7 +175,7 @@ def main() -> None:
     full = make_scene(PRESETS["default"], calib=cal, rng=5000, n_larvae=5, right=False).left
     full_bgr = cv2.cvtColor(full, cv2.COLOR_GRAY2BGR)
 
-    hdr = (f"{'segmenter':<9} {'set':<8} {'n':>3} {'F1':>6} {'prec':>6} {'rec':>6} {'mIoU':>5} {'ovl':>6}  "
+    hdr = (f"{'segmenter':<11} {'set':<8} {'n':>3} {'F1':>6} {'prec':>6} {'rec':>6} {'mIoU':>5} {'ovl':>6}  "
            f"{'FP by distractor kind (a FP may touch several)':<48}")
     print(hdr)
     rows = [(n, s, d) for n, s in segs.items() for d in ("default", "hard")] + [("hsv", HsvSegmenter(), "colour")]
@@ -199,16 +198,16 @@ def main() -> None:
         aps = f" {fmt(r['seg'])}" if args.ap and r["seg"] else ""
         if r["seg_ranked"]:
             aps += f" | all scored detections (COCO): {fmt(r['seg_ranked'])}"
-        print(f"{name:<9} {dname:<8} {len(scenes):>3} {det['f1'] or 0:>6.3f} {det['precision'] or 0:>6.3f} "
+        print(f"{name:<11} {dname:<8} {len(scenes):>3} {det['f1'] or 0:>6.3f} {det['precision'] or 0:>6.3f} "
               f"{det['recall'] or 0:>6.3f} {r['miou']:>5.2f} {r['ovl'][0]:>3}/{r['ovl'][1]:<2}  "
               f"fp {det['fp']}: {kinds}{aps}")
     for name, seg in segs.items():
         fps = sum(len(seg.segment(s["left"])) for s in empty)
-        print(f"{name:<9} empty    {len(empty):>3} FPs {fps} ({fps / max(len(empty), 1):.2f} per frame)")
+        print(f"{name:<11} empty    {len(empty):>3} FPs {fps} ({fps / max(len(empty), 1):.2f} per frame)")
     timed = [(name, seg, full_bgr if name == "hsv" else full)
              for name, seg in list(segs.items()) + [("hsv", HsvSegmenter())]]
     for (name, _, _), ms in zip(timed, _time_interleaved([(seg, img) for _, seg, img in timed])):
-        print(f"{name:<9} full 3072x2048 frame: {ms:.1f} ms "
+        print(f"{name:<11} full 3072x2048 frame: {ms:.1f} ms "
               f"(median of 7, interleaved, {args.threads} OpenCV threads)")
     if args.stereo:
         from pestloc.pipeline import Locator, LocatorConfig
@@ -229,8 +228,8 @@ def main() -> None:
         loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), continuation_check=True))
         _print_3d("nir, continuation check on", scenes,
                   [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
-        loc = Locator(rig, segmenter=segs["nir-acc"])
-        _print_3d("nir-acc (learned acceptance)", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
+        loc = Locator(rig, segmenter=segs["nir-learned"])
+        _print_3d("nir-learned", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
         untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=hint)
         loc = Locator(rig, segmenter=untrimmed)
         _print_3d("nir, no shadow trim", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])

@@ -91,6 +91,20 @@ def test_shipped_model_is_opt_in():
         NirConfig(acceptance="model.json")
 
 
+def test_nir_learned_is_a_registry_name():
+    from pestloc.pipeline import Locator
+    from pestloc.rectification import StereoRig
+    from pestloc.segmentation import get
+    seg = get("nir-learned", scale=SCALE)
+    assert isinstance(seg, NirSegmenter) and seg.config.acceptance == shipped_acceptance()
+    assert seg.config.scale == SCALE
+    own = fit_acceptance(*_toy(80))
+    assert get("nir-learned", config=NirConfig(acceptance=own)).config.acceptance is own
+    loc = Locator(StereoRig.from_calibration(CAL, warn=False), segmenter="nir-learned")
+    assert loc.segmenter.config.acceptance == shipped_acceptance()
+    assert loc.segmenter.config.scale == ScaleHint(CAL.left.fx, loc.config.depth_range_mm)
+
+
 def test_base_features_are_in_millimetres():
     ft = dict(area_px=400.0, width_px=10.0, elongation=4.0, level=0.6, median_darkness=0.5, darkness_std=0.1,
               texture=0.05, edge_sharpness=0.3, width_cv=0.1, shading=0.02)

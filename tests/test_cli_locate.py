@@ -210,8 +210,9 @@ def test_locate_with_a_fitted_nir_acceptance_model(tmp_path, data, capsys):
     assert AcceptanceModel.load(shipped) == shipped_acceptance()
     assert main(base + ["--nir-acceptance", str(shipped), "--out", str(tmp_path / "c.json")]) == 0
     assert main(base + ["--nir-acceptance", "shipped", "--out", str(tmp_path / "f.json")]) == 0
-    c, f = (json.loads((tmp_path / n).read_text())["targets"] for n in ("c.json", "f.json"))
-    assert len(c) >= 1 and [t["mask_rle"] for t in c] == [t["mask_rle"] for t in f]
+    assert main(base + ["--segmenter", "nir-learned", "--out", str(tmp_path / "g.json")]) == 0
+    c, f, g = (json.loads((tmp_path / n).read_text())["targets"] for n in ("c.json", "f.json", "g.json"))
+    assert len(c) >= 1 and [t["mask_rle"] for t in c] == [t["mask_rle"] for t in f] == [t["mask_rle"] for t in g]
     assert all(0 <= t["score"] <= 1 for t in c)
     capsys.readouterr()
     assert main(base + ["--nir-acceptance", str(tmp_path / "none.json"), "--out", str(tmp_path / "d.json")]) == 2

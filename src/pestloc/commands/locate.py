@@ -27,7 +27,7 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
     from ..segmentation import available
     if segmenter not in available():
         raise InputError(f"--segmenter must be one of {sorted(available())}, got {segmenter!r}")
-    if nir_acceptance is not None and segmenter != "nir":
+    if nir_acceptance is not None and segmenter not in ("nir", "nir-learned"):
         raise InputError(f"--nir-acceptance is for --segmenter nir, not {segmenter}")
     rig = StereoRig.from_calibration(io.read_calibration(calib))
     try:
@@ -75,7 +75,8 @@ def locate(
     right: str = typer.Argument(..., help="Right image, or a folder / quoted glob of right images."),
     calib: Path = typer.Option(..., "--calib", help="Calibration JSON (or OpenCV YAML)."),
     out: Path = typer.Option(..., "--out", help="RESULT.json for one pair; a folder for many."),
-    segmenter: str = typer.Option("nir", "--segmenter", help="nir (default), otsu, hsv or truth (the scene's left_instances.png)."),
+    segmenter: str = typer.Option("nir", "--segmenter", help="nir (default), nir-learned (nir with the learned "
+                                  "acceptance), maskrcnn, otsu, hsv or truth (the scene's left_instances.png)."),
     depth_range_mm: tuple[float, float] = typer.Option((400.0, 600.0), "--depth-range-mm"),
     workspace_mm: tuple[float, float, float, float] = typer.Option(
         None, "--workspace-mm", help="XMIN XMAX YMIN YMAX in the left camera frame, mm."),

@@ -741,6 +741,19 @@ def _features(mask: NDArray[np.bool_], d: NDArray, s: NDArray, bgu: NDArray, lev
                 texture=texture, edge_sharpness=sharp, width_cv=wcv, shading=shading)
 
 
+def learned_nir(config: NirConfig | None = None, *, scale: ScaleHint | None = None,
+                keep_all: bool = False) -> NirSegmenter:
+    """`NirSegmenter` with the shipped learned acceptance (``--segmenter nir-learned``; docs/segmentation.md).
+
+    A `config` that has its own ``acceptance`` keeps it.
+    """
+    from .acceptance import shipped_acceptance
+    cfg = config or NirConfig()
+    if cfg.acceptance is None:
+        cfg = replace(cfg, acceptance=shipped_acceptance())
+    return NirSegmenter(cfg, scale=scale, keep_all=keep_all)
+
+
 @dataclass(frozen=True)
 class OtsuConfig:
     blur_sigma_px: float = 1.0
