@@ -228,8 +228,10 @@ def main() -> None:
         loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), continuation_check=True))
         _print_3d("nir, continuation check on", scenes,
                   [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
-        loc = Locator(rig, segmenter=segs["nir-learned"])
-        _print_3d("nir-learned", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
+        for check in (False, True):
+            loc = Locator(rig, segmenter=segs["nir-learned"], config=replace(LocatorConfig(), continuation_check=check))
+            _print_3d("nir-learned" + (", continuation check on" if check else ""), scenes,
+                      [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
         untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=hint)
         loc = Locator(rig, segmenter=untrimmed)
         _print_3d("nir, no shadow trim", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])

@@ -65,7 +65,7 @@ def test_model_file_round_trip_and_clear_errors(tmp_path):
     p = tmp_path / "m.json"
     m.save(p)
     back = AcceptanceModel.load(p)
-    assert back == m and back.meta == {"note": "toy"}
+    assert back == m and back.meta == m.meta and back.meta["note"] == "toy" and back.meta["converged"]
     np.testing.assert_array_equal(back.probability(B), m.probability(B))
     with pytest.raises(InputError, match="no such"):
         AcceptanceModel.load(tmp_path / "missing.json")
@@ -75,7 +75,7 @@ def test_model_file_round_trip_and_clear_errors(tmp_path):
     d = m.to_dict()
     for change, msg in (({"format": "other"}, "not a pestloc"), ({"features": ["a"]}, "features"),
                         ({"coef": d["coef"][:-1]}, "malformed"), ({"threshold": 1.5}, "malformed"),
-                        ({"intercept": "x"}, "malformed")):
+                        ({"intercept": "x"}, "malformed"), ({"degree": 2.5}, "malformed")):
         (tmp_path / "c.json").write_text(json.dumps({**d, **change}))
         with pytest.raises(InputError, match=msg):
             AcceptanceModel.load(tmp_path / "c.json")
@@ -145,17 +145,27 @@ def test_candidates_are_what_segment_decides_on(scene):
     assert [i.score for i in out] == [f["acceptance"] for _, f in cands if f["ok"]]
 
 
+def test_shipped_model_scores_pinned(scene):
+    """The shipped model on this version's features: a change to `_features` or the model shows here."""
+    seg = NirSegmenter(NirConfig(acceptance=shipped_acceptance()), scale=SCALE)
+    got = [(c.offset_xy, f["acceptance"]) for c, f in seg.candidates(scene.left)]
+    want = [((667, 201), 0.987652), ((431, 265), 0.004884), ((582, 274), 0.006483), ((519, 399), 0.93023)]
+    assert [g[0] for g in got] == [w[0] for w in want]
+    np.testing.assert_allclose([g[1] for g in got], [w[1] for w in want], atol=2e-6)
+
+
 def test_candidate_rows_label_against_the_true_masks(scene):
     seg = NirSegmenter(NirConfig(acceptance=None), scale=SCALE)
     ids = [lv["id"] for lv in scene.gt["larvae"]]
     masks = np.stack([scene.left_instances == i for i in ids])
-    B, y, iou, cascade = candidate_rows(seg, scene.left, masks)
+    B, y, iou, cascade, match = candidate_rows(seg, scene.left, masks)
     assert B.shape == (len(y), len(BASE_FEATURES)) and np.all(np.isfinite(B))
     assert y.sum() >= 2 and np.all((iou >= 0) & (iou <= 1)) and np.array_equal(y, iou >= 0.5)
+    assert np.all(match[y] >= 0) and len(set(match[y])) == y.sum()    # each hit on its own larva here
     # the hand-set rule's accepted candidates are exactly `segment`'s output (the default rule)
     assert cascade.sum() == len(seg.segment(scene.left)) == len(NirSegmenter(scale=SCALE).segment(scene.left))
-    _, y0, iou0, _ = candidate_rows(seg, scene.left, np.zeros((0,) + scene.left.shape, bool))
-    assert not y0.any() and not iou0.any()
+    _, y0, iou0, _, m0 = candidate_rows(seg, scene.left, np.zeros((0,) + scene.left.shape, bool))
+    assert not y0.any() and not iou0.any() and np.all(m0 == -1)
     with pytest.raises(ValueError, match="n, H, W"):
         candidate_rows(seg, scene.left, masks[0])
 
@@ -170,10 +180,37 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     assert "hand-set thresholds" in text and "learned, 2-fold CV" in text
     m = AcceptanceModel.load(out)
     rep = m.meta["report"]
-    assert rep["images"] == 4 and rep["larvae"] >= 4 and rep["hand_set_rule"]["tp"] >= 1
+    assert rep["images"] == 4 and rep["larvae"] >= 4 and rep["hand_set_rule"]["tp"] >= 1 and m.meta["folds"] == 2
+    assert m.meta["command"].startswith("pestloc") and "fit-nir" in m.meta["command"]
     seg = NirSegmenter(NirConfig(acceptance=m), scale=SCALE)
     sc = make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=100, n_larvae=None, right=False)
     assert all(0 <= i.score <= 1 for i in seg.segment(sc.left))
-    assert main(["fit-nir", str(data), "--out", str(out), "--threshold", "1.5"]) == 2
+    capsys.readouterr()
+    for args, needle in ((["--threshold", "1.5"], "--threshold"), (["--folds", "1"], "--folds"),
+                         (["--folds", "-2"], "--folds")):
+        assert main(["fit-nir", str(data), "--out", str(out), *args]) == 2
+        _one_line_error(capsys, needle)
     assert main(["fit-nir", str(tmp_path / "nothing"), "--out", str(out)]) == 2
-    assert "error:" in capsys.readouterr().err
+    _one_line_error(capsys, "nothing")
+    assert main(["fit-nir", str(data), "--out", str(tmp_path / "no" / "m.json")]) == 2
+    _one_line_error(capsys, "cannot write")
+    assert main(["fit-nir", str(data), "--out", str(tmp_path)]) == 2
+    _one_line_error(capsys, "folder")
+
+
+def test_fit_nir_on_one_source_image_skips_the_cross_validation(tmp_path, capsys):
+    data = tmp_path / "one"
+    assert main(["synth", "--out", str(data), "--scenes", "1", "--seed", "104", "--roi", *map(str, ROI),
+                 "--larvae", "3", "--left-only", "--no-progress"]) == 0
+    out = tmp_path / "m.json"
+    assert main(["fit-nir", str(data), "--out", str(out)]) == 0
+    text = capsys.readouterr()
+    assert "cross-validation skipped" in text.err and "CV" not in text.out
+    m = AcceptanceModel.load(out)
+    assert m.meta["folds"] == 0 and "cross_validated" not in m.meta["report"] and m.meta["converged"]
+
+
+def _one_line_error(capsys, needle):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and err[-1].startswith("error:") and needle in err[-1], err
+    assert not any("Traceback" in line for line in err)

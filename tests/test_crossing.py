@@ -122,3 +122,20 @@ def test_nir_finds_both_larvae_of_an_x():
 
     assert all(max((_iou(full(i), t) for i in on), default=0) >= 0.7 for t in truths)
     assert not all(max((_iou(full(i), t) for i in off), default=0) >= 0.5 for t in truths)
+
+
+def test_hull_of_the_row_ends_is_the_hull_of_the_mask():
+    """`split_crossing`'s solidity test takes the hull of each row's run ends: the same polygon."""
+    rng = np.random.default_rng(3)
+    row3 = np.ones((1, 3), np.uint8)
+    for k in range(200):
+        m = np.zeros((40, 50), np.uint8)
+        for _ in range(int(rng.integers(1, 4))):
+            p0, p1 = rng.integers(0, [50, 40], size=(2, 2))
+            cv2.line(m, tuple(map(int, p0)), tuple(map(int, p1)), 1, int(rng.integers(1, 8)))
+        if k % 3 == 0:
+            m |= (rng.random(m.shape) < 0.05).astype(np.uint8)   # scattered pixels, some on the border
+        rim = cv2.subtract(m, cv2.erode(m, row3, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+        a = cv2.contourArea(cv2.convexHull(cv2.findNonZero(m)))
+        b = cv2.contourArea(cv2.convexHull(cv2.findNonZero(rim)))
+        assert a == b

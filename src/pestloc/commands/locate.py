@@ -28,7 +28,7 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
     if segmenter not in available():
         raise InputError(f"--segmenter must be one of {sorted(available())}, got {segmenter!r}")
     if nir_acceptance is not None and segmenter not in ("nir", "nir-learned"):
-        raise InputError(f"--nir-acceptance is for --segmenter nir, not {segmenter}")
+        raise InputError(f"--nir-acceptance is for --segmenter nir or nir-learned, not {segmenter}")
     rig = StereoRig.from_calibration(io.read_calibration(calib))
     try:
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
@@ -94,8 +94,8 @@ def locate(
              "fewer wrong shots, fewer shots (docs/pipeline.md)."),
     nir_acceptance: str = typer.Option(
         None, "--nir-acceptance",
-        help="Accept nir candidates by a learned model instead of the hand-set thresholds: 'shipped' (fitted "
-             "on generator scenes) or a `pestloc fit-nir` JSON (docs/segmentation.md)."),
+        help="Accept nir candidates by a learned model instead of the hand-set thresholds: a `pestloc fit-nir` "
+             "JSON, or 'shipped' (fitted on generator scenes; a file named so: ./shipped)."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,

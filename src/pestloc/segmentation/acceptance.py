@@ -43,7 +43,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize
 
 from ..errors import InputError
 from .base import ScaleHint
@@ -132,6 +131,8 @@ class AcceptanceModel:
             raise InputError(f"{name}: not a pestloc nir acceptance model (format {_FORMAT!r})")
         if d.get("features") != list(BASE_FEATURES):
             raise InputError(f"{name}: features {d.get('features')} differ from this version's {list(BASE_FEATURES)}")
+        if d.get("degree") not in (1, 2):
+            raise InputError(f"{name}: malformed model (degree {d.get('degree')!r}, expected 1 or 2)")
         try:
             return cls(tuple(map(float, d["base_mean"])), tuple(map(float, d["base_std"])),
                        tuple(map(float, d["mean"])), tuple(map(float, d["std"])), tuple(map(float, d["coef"])),
@@ -168,8 +169,10 @@ def fit_acceptance(B: NDArray, labels: NDArray, *, degree: int = 2, lam: float =
 
     Minimises the mean logistic loss plus ``lam`` times the squared norm of
     the coefficients (the intercept is not penalised), on standardised
-    features.
+    features. ``meta`` is kept in the model, with whether the optimiser
+    converged (``converged``, ``iterations``).
     """
+    from scipy.optimize import minimize
     B = np.asarray(B, np.float64).reshape(-1, len(BASE_FEATURES))
     y = np.asarray(labels, bool).ravel().astype(np.float64)
     if len(y) != len(B):
@@ -197,17 +200,19 @@ def fit_acceptance(B: NDArray, labels: NDArray, *, degree: int = 2, lam: float =
 
     res = minimize(loss, np.zeros(A.shape[1] + 1), jac=True, method="L-BFGS-B", options={"maxiter": 2000})
     w = res.x
+    info = {**(meta or {}), "converged": bool(res.success), "iterations": int(res.nit)}
     return AcceptanceModel(tuple(bm), tuple(bs), tuple(qm), tuple(qs), tuple(w[:-1]), float(w[-1]),
-                           threshold, degree, dict(meta or {}))
+                           threshold, degree, info)
 
 
 def candidate_rows(segmenter, image: NDArray[np.uint8], masks: NDArray[np.bool_], *, min_iou: float = 0.5):
     """Label a `NirSegmenter`'s candidates of one image against its true masks.
 
-    Returns ``(B, labels, best_iou, cascade)``: base features ``(N, 10)`` of
-    every candidate that passes the shape filters, whether it matches a true
-    mask (IoU >= `min_iou`, its mask cast-shadow trimmed as an accepted one
-    would be), its best IoU, and whether the hand-set rule accepts it.
+    Returns ``(B, labels, best_iou, cascade, match)``: base features
+    ``(N, 10)`` of every candidate that passes the shape filters, whether it
+    matches a true mask (IoU >= `min_iou`, its mask cast-shadow trimmed as
+    an accepted one would be), its best IoU, whether the hand-set rule
+    accepts it, and the index of the best true mask (-1: none overlaps).
     ``masks`` is ``(n, H, W)`` bool (n may be 0: an empty frame).
     """
     cands = segmenter.candidates(image)
@@ -215,21 +220,24 @@ def candidate_rows(segmenter, image: NDArray[np.uint8], masks: NDArray[np.bool_]
     if masks.ndim != 3:
         raise ValueError(f"`masks` must be (n, H, W), got shape {masks.shape}")
     areas = masks.sum(axis=(1, 2))
-    ious = []
+    ious, match = [], []
     for inst, _ in cands:
         x0, y0 = inst.offset_xy
         h, w = inst.mask.shape
-        best = 0.0
+        best, k = 0.0, -1
         if len(masks):
             inter = masks[:, y0:y0 + h, x0:x0 + w][:, inst.mask].sum(axis=1)
             iou = inter / np.maximum(areas + int(inst.mask.sum()) - inter, 1)
-            best = float(iou.max())
+            k = int(np.argmax(iou))
+            best = float(iou[k])
+            k = k if best > 0 else -1
         ious.append(best)
+        match.append(k)
     feats = [f for _, f in cands]
     B = base_features(feats, segmenter.config.scale)
     ious = np.asarray(ious, np.float64)
     cascade = np.array([segmenter.cascade_accepts(f) for f in feats], bool)
-    return B, ious >= min_iou, ious, cascade
+    return B, ious >= min_iou, ious, cascade, np.asarray(match, np.int64)
 
 
 def cross_validate(B: NDArray, labels: NDArray, groups: NDArray, *, folds: int = 5, seed: int = 0,

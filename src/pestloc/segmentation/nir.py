@@ -189,7 +189,6 @@ class NirSegmenter:
             cfg = replace(cfg, scale=scale)
         self.config = cfg
         self.keep_all = keep_all
-        self._collect = False                         # `candidates`: every shape-passing piece, trimmed
         self.last_features: list[dict] = []
         self.last_prefilter: list[dict] = []
         k = int(round(cfg.background_kernel_mm * cfg.scale.focal_px / cfg.scale.depth_range_mm[0]
@@ -205,16 +204,16 @@ class NirSegmenter:
         would be, and ``features["ok"]`` tells whether `segment` accepts it.
         This is the training data of `pestloc.segmentation.acceptance`.
         """
-        self._collect = True
-        try:
-            out = self.segment(image)
-        finally:
-            self._collect = False
+        out = self._segment(image, collect=True)
         return [(inst, ft) for inst, ft in zip(out, self.last_features)
                 if not ft.get("shape_only") and self._shape_ok(ft)]
 
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
         """Larva instances of one ``(H, W)`` grey (or BGR) uint8 image, as mask crops."""
+        return self._segment(image)
+
+    def _segment(self, image: NDArray[np.uint8], collect: bool = False) -> list[Instance]:
+        """`segment`; with `collect`, every refined piece, the shape-passing ones trimmed (`candidates`)."""
         grey = check_image(image)
         cfg = self.config
         H, W = grey.shape
@@ -270,7 +269,8 @@ class NirSegmenter:
                 continue
             seeds.append(((x, y, w, h), lab[y:y + h, x:x + w] == i, 0.0))
         for box, seed, t_used in seeds:
-            for inst, feat in self._refine(grey, bg, box, seed, thr, floor, t_used * cfg.split_refine_ratio):
+            for inst, feat in self._refine(grey, bg, box, seed, thr, floor, t_used * cfg.split_refine_ratio,
+                                           collect=collect):
                 out.append(inst)
                 self.last_features.append(feat)
         return out
@@ -323,7 +323,7 @@ class NirSegmenter:
         otsu = cv2.threshold(sample.reshape(1, -1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)[0] / 255.0
         return float(max(otsu, cfg.min_darkness))
 
-    def _refine(self, grey, bg, box, seed_lr, thr, floor, t_min=0.0):
+    def _refine(self, grey, bg, box, seed_lr, thr, floor, t_min=0.0, collect=False):
         """Accepted full-resolution (instance, features) of one low-res seed.
 
         ``box`` is the seed's low-res box, ``seed_lr`` its mask there. The
@@ -360,16 +360,16 @@ class NirSegmenter:
                     if j not in masks:
                         masks[j] = self._component_mask(lab2, j)
                     (wx, wy), mask = masks[j]
-                    if not (self.keep_all or self._collect) and cv2.countNonZero(mask.view(np.uint8)) < amin:
+                    if not (self.keep_all or collect) and cv2.countNonZero(mask.view(np.uint8)) < amin:
                         continue                      # every piece (a subset) would fail the area filter
                     win = (slice(wy, wy + mask.shape[0]), slice(wx, wx + mask.shape[1]))
                     found += self._pieces(mask, d[win], s[win], bgu[win], level, open_fraction,
-                                          (X0 + wx, Y0 + wy))
+                                          (X0 + wx, Y0 + wy), collect)
                 if not first:
                     first = found
                 if any(f["ok"] for _, f in found):
-                    return found if self.keep_all or self._collect else [r for r in found if r[1]["ok"]]
-        return first if self.keep_all or self._collect else []
+                    return found if self.keep_all or collect else [r for r in found if r[1]["ok"]]
+        return first if self.keep_all or collect else []
 
     def _crop(self, grey, bg, box, seed_lr, floor):
         """Full-resolution arrays of a low-res seed's box, padded by half the widest body.
@@ -424,7 +424,7 @@ class NirSegmenter:
         comp = (lab2[y0:y1, x0:x1] == j).view(np.uint8)
         return (x0, y0), _fill_small_holes(cv2.morphologyEx(comp, cv2.MORPH_CLOSE, _DISC3))
 
-    def _pieces(self, mask, d, s, bgu, level, open_fraction, xy) -> list:
+    def _pieces(self, mask, d, s, bgu, level, open_fraction, xy, collect=False) -> list:
         """(instance, features) of each piece of a closed mask after the opening (window arrays).
 
         ``xy`` is the window's offset in the image.
@@ -444,7 +444,7 @@ class NirSegmenter:
             feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok,
                              pre if part is mask else None)     # the unsplit mask: reuse its distances
             feat["ok"] = self._accept(feat)
-            trim = feat["ok"] or self._collect and not feat.get("shape_only") and self._shape_ok(feat)
+            trim = feat["ok"] or collect and not feat.get("shape_only") and self._shape_ok(feat)
             if trim and cfg.shadow_trim is not None:
                 part, trim = trim_cast_shadow(part, d, cfg.shadow_trim)
                 feat["shadow_trim"] = trim
