@@ -46,6 +46,10 @@ regions against the local leaf brightness, in two passes:
      body cue (neither a rim darker than the centre, ``cue_min_shading``,
      nor clear banded texture, ``cue_min_texture``).
 
+   Opt-in, a learned model decides instead of these appearance filters
+   (``acceptance``, `pestloc.segmentation.acceptance`; ``--segmenter
+   nir-learned``).
+
 The pipeline additionally drops candidates that stereo puts behind the
 leaf around them (leaf holes); this module only sees the left image.
 
@@ -625,10 +629,13 @@ def _median(v: NDArray[np.float32]) -> np.float32:
 
 
 def _percentile(v: NDArray, q: float):
-    """``np.percentile(v, q)`` (its default, linear method) of a 1-D float or integer array, bit for bit.
+    """``np.percentile(v, q)`` (its default, linear method) of a 1-D float or integer array: the same value.
+
+    The same bits and dtype (tested), up to the sign of a zero; integer
+    input gives a Python float where NumPy gives a float64 of the same value.
 
     NumPy's own spends most of its time on bookkeeping for the general
-    case; this one partitions and interpolates exactly as it does.
+    case; this one partitions and interpolates as it does.
     """
     n = v.size
     if n == 0 or not 0 <= q <= 100 or v.dtype.kind not in "fiu":
