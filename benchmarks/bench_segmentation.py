@@ -125,7 +125,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs=2, default=(1000, 1110),
                     help="first and last+1 seed (default: 110 scenes, 312 larvae on default)")
-    ap.add_argument("--empty", type=int, default=60, help="empty default frames (seeds 2000+)")
+    ap.add_argument("--empty", type=int, default=60, help="empty default frames (seeds --empty-seed+)")
+    ap.add_argument("--empty-seed", type=int, default=2000, help="first seed of the empty frames")
     ap.add_argument("--colour", type=int, default=30, help="colour scenes for hsv (seeds 3000+)")
     ap.add_argument("--roi", type=int, nargs=4, default=(768, 512, 1536, 1024))
     ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache"))
@@ -169,7 +170,7 @@ def main() -> None:
     sets = {name: [_load_or_make(args.cache, tag(name), PRESETS[name], s, roi, right=args.stereo and name == "default")
                    for s in seeds] for name in ("default", "hard")}
     empty = [_load_or_make(args.cache, "empty", PRESETS["default"], s, roi, n_larvae=0)
-             for s in range(2000, 2000 + args.empty)]
+             for s in range(args.empty_seed, args.empty_seed + args.empty)]
     colour = [_load_or_make(args.cache, "color", replace(PRESETS["default"], color=True), s, roi)
               for s in range(3000, 3000 + args.colour)]
     full = make_scene(PRESETS["default"], calib=cal, rng=5000, n_larvae=5, right=False).left

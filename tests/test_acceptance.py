@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from pestloc.cli import main
 from pestloc.errors import InputError
-from pestloc.segmentation.acceptance import (BASE_FEATURES, AcceptanceModel, base_features, candidate_rows,
-                                             cross_validate, fit_acceptance, shipped_acceptance)
+from pestloc.segmentation.acceptance import (BASE_FEATURES, FIRST_CANDIDATES, BEST_CANDIDATES, AcceptanceModel,
+                                             base_features, candidate_rows, cross_validate, fit_acceptance,
+                                             shipped_acceptance)
 from pestloc.segmentation.base import ScaleHint
-from pestloc.segmentation.nir import NirConfig, NirSegmenter
+from pestloc.segmentation.nir import NirConfig, NirSegmenter, non_max_suppression
+from pestloc.types import Instance
 from pestloc.synthetic import PRESETS, default_calibration, make_scene
 
 CAL = default_calibration(rng=0)
@@ -81,6 +84,69 @@ def test_model_file_round_trip_and_clear_errors(tmp_path):
             AcceptanceModel.load(tmp_path / "c.json")
 
 
+def test_model_records_the_candidates_it_was_fitted_on(tmp_path):
+    B, y = _toy(80)
+    m = fit_acceptance(B, y, candidates=BEST_CANDIDATES)
+    assert m.candidates == {"refine_fractions": (0.4, 0.5), "open_fractions": (0.0, 0.6), "select": "best"}
+    m.save(tmp_path / "m.json")
+    assert AcceptanceModel.load(tmp_path / "m.json").candidates == m.candidates
+    cfg = NirConfig().with_acceptance(m)                 # the model brings its candidate settings
+    assert (cfg.acceptance, cfg.refine_fractions, cfg.open_fractions, cfg.select) == (
+        m, (0.4, 0.5), (0.0, 0.6), "best")
+    assert fit_acceptance(B, y).candidates == {**FIRST_CANDIDATES}
+    d = m.to_dict()
+    del d["candidates"]                                  # a session-19 file: fitted on nir's own candidates
+    (tmp_path / "old.json").write_text(json.dumps(d))
+    old = AcceptanceModel.load(tmp_path / "old.json")
+    assert old.candidates == FIRST_CANDIDATES and NirConfig().with_acceptance(old).select == "first"
+    for bad in ({"select": "all"}, {"refine_fractions": []}, {"open_fractions": "x"}):
+        (tmp_path / "bad.json").write_text(json.dumps({**m.to_dict(), "candidates": {**BEST_CANDIDATES, **bad}}))
+        with pytest.raises(InputError, match="malformed"):
+            AcceptanceModel.load(tmp_path / "bad.json")
+
+
+def test_non_max_suppression_keeps_the_best_of_overlapping_masks():
+    a = Instance(np.ones((10, 10), bool), (0, 0), 0.9)
+    b = Instance(np.ones((10, 10), bool), (5, 0), 0.95)      # half of a
+    c = Instance(np.ones((10, 10), bool), (30, 30), 0.5)     # apart
+    ring = np.ones((10, 10), bool)
+    ring[2:8, 2:8] = False
+    d = Instance(ring, (0, 0), 0.99)                          # a ring in a's box, wholly on a
+    assert non_max_suppression([a, b, c], [0.9, 0.95, 0.5], 0.3) == [1, 2]
+    assert non_max_suppression([a, b, c], [0.9, 0.95, 0.5], 0.6) == [1, 0, 2]
+    assert non_max_suppression([a, a], [0.5, 0.5], 0.3) == [0]           # a tie keeps the first
+    assert non_max_suppression([d, a], [0.99, 0.9], 0.99) == [0]         # the ring lies wholly on a
+    inner = Instance(np.ones((6, 6), bool), (2, 2), 0.1)                  # in the ring's hole: no overlap
+    assert non_max_suppression([d, inner], [0.99, 0.1], 0.0) == [0, 1]
+    assert non_max_suppression([], [], 0.3) == []
+
+
+def test_select_best_keeps_one_piece_per_larva(scene):
+    m = replace(shipped_acceptance(), candidates=BEST_CANDIDATES)   # its scores, ranking more candidates
+    seg = NirSegmenter(NirConfig().with_acceptance(m), scale=SCALE)
+    assert seg.config.select == m.candidates["select"] == "best"
+    out = seg.segment(scene.left)
+    cands = seg.candidates(scene.left)
+    assert {(f["refine_fraction"], f["open_fraction"]) for _, f in cands} == {
+        (a, b) for a in m.candidates["refine_fractions"] for b in m.candidates["open_fractions"]}
+    ok = [(i.offset_xy, i.mask.tobytes()) for i, f in cands if f["ok"]]
+    assert ok == [(i.offset_xy, i.mask.tobytes()) for i in out] and len(out) >= 2
+    assert non_max_suppression(out, [i.score for i in out], seg.config.nms_overlap) == sorted(
+        range(len(out)), key=lambda k: -out[k].score)       # nothing left to suppress
+    sup = [f for _, f in cands if f.get("suppressed")]
+    assert sup and all(seg.failed_filters(f) == ["suppressed"] and f["acceptance"] >= m.threshold for f in sup)
+    assert all("untrimmed" in f for _, f in cands)
+    ids = [lv["id"] for lv in scene.gt["larvae"]]
+    masks = np.stack([scene.left_instances == i for i in ids])
+    _, y, _, _, match = candidate_rows(seg, scene.left, masks)
+    hits = match[y & np.array([f["ok"] for _, f in cands])]
+    assert len(hits) == len(set(hits.tolist())) >= 2           # no larva twice
+    with pytest.raises(ValueError, match="select"):
+        NirConfig(select="all")
+    with pytest.raises(ValueError, match="nms_overlap"):
+        NirConfig(nms_overlap=1.0)
+
+
 def test_shipped_model_is_opt_in():
     m = shipped_acceptance()
     assert NirConfig().acceptance is None                  # the hand-set thresholds stay the default
@@ -134,7 +200,7 @@ def test_cross_validation_is_seeded_and_keeps_groups_together():
 
 
 def test_candidates_are_what_segment_decides_on(scene):
-    seg = NirSegmenter(NirConfig(acceptance=shipped_acceptance()), scale=SCALE)
+    seg = NirSegmenter(NirConfig(acceptance=shipped_acceptance(), select="first"), scale=SCALE)
     out = seg.segment(scene.left)
     cands = seg.candidates(scene.left)
     assert len(cands) >= len(out) >= 1
@@ -181,13 +247,24 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     m = AcceptanceModel.load(out)
     rep = m.meta["report"]
     assert rep["images"] == 4 and rep["larvae"] >= 4 and rep["hand_set_rule"]["tp"] >= 1 and m.meta["folds"] == 2
+    assert m.candidates == FIRST_CANDIDATES and rep["larvae"] >= rep["larvae_with_a_candidate"] >= 1
+    assert 0 <= rep["empty_frames"] < rep["images"]
+    assert 0 <= rep["hand_set_rule"]["fp_on_empty_frames"] <= rep["hand_set_rule"]["fp"]
+    best = tmp_path / "best.json"
+    assert main(["fit-nir", str(data), "--out", str(best), "--folds", "2", "--select", "best"]) == 0
+    mb = AcceptanceModel.load(best)
+    assert mb.candidates == BEST_CANDIDATES
+    # the hand-set rule is reported on nir's own candidates either way; 'best' has more candidates
+    assert mb.meta["report"]["hand_set_rule"] == rep["hand_set_rule"]
+    assert mb.meta["report"]["candidates"] > rep["candidates"]
+    assert mb.meta["report"]["larvae_with_a_candidate"] >= rep["larvae_with_a_candidate"]
     assert m.meta["command"].startswith("pestloc") and "fit-nir" in m.meta["command"]
     seg = NirSegmenter(NirConfig(acceptance=m), scale=SCALE)
     sc = make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=100, n_larvae=None, right=False)
     assert all(0 <= i.score <= 1 for i in seg.segment(sc.left))
     capsys.readouterr()
     for args, needle in ((["--threshold", "1.5"], "--threshold"), (["--folds", "1"], "--folds"),
-                         (["--folds", "-2"], "--folds")):
+                         (["--folds", "-2"], "--folds"), (["--select", "all"], "--select")):
         assert main(["fit-nir", str(data), "--out", str(out), *args]) == 2
         _one_line_error(capsys, needle)
     assert main(["fit-nir", str(tmp_path / "nothing"), "--out", str(out)]) == 2

@@ -17,17 +17,18 @@ def register(app: typer.Typer) -> None:
     app.command("fit-nir")(fit_nir)
 
 
-def _counts(accept, labels, larva, n_gt: int) -> dict:
+def _counts(accept, labels, larva, n_gt: int, empty) -> dict:
     """Detection counts, one to one: a second accepted candidate on the same larva is a false positive.
 
-    ``larva`` holds a unique id of each candidate's best true larva (over all images).
+    ``larva`` holds a unique id of each candidate's best true larva (over all images); ``empty``
+    tells the candidates of images without larvae (their false positives are also counted apart).
     """
     hits = accept & labels
     tp = len(np.unique(larva[hits]))
     fp = int(np.sum(accept)) - tp
     fn = n_gt - tp
     return dict(tp=tp, fp=fp, fn=fn, precision=tp / max(tp + fp, 1), recall=tp / max(n_gt, 1),
-                f1=2 * tp / max(2 * tp + fp + fn, 1))
+                f1=2 * tp / max(2 * tp + fp + fn, 1), fp_on_empty_frames=int(np.sum(accept & empty)))
 
 
 def fit_nir(
@@ -46,13 +47,18 @@ def fit_nir(
     folds: int = typer.Option(5, "--folds", help="Cross-validation folds over source images (0: none; at most "
                                                  "one per source image)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the fold split."),
+    select: str = typer.Option("first", "--select", help="first: nir's own candidates (the shipped model's); "
+                                                         "best: candidates of several refine and open fractions, "
+                                                         "the accepted ones chosen by probability (non-maximum "
+                                                         "suppression; docs/segmentation.md)."),
 ) -> None:
     """Fit which `nir` candidates are larvae (a logistic regression) and report it against the hand-set rule."""
     from ..io import read_calibration
     from ..learn.data import load_coco, merge_datasets
-    from ..segmentation.acceptance import candidate_rows, cross_validate, fit_acceptance
+    from ..segmentation.acceptance import (FIRST_CANDIDATES, BEST_CANDIDATES, cross_validate, fit_acceptance,
+                                           label_candidates)
     from ..segmentation.base import ScaleHint
-    from ..segmentation.nir import NirConfig, NirSegmenter
+    from ..segmentation.nir import NirConfig, NirSegmenter, non_max_suppression
     from .train import coco_path
 
     if not 0 < threshold < 1:
@@ -65,6 +71,8 @@ def fit_nir(
         raise InputError(f"--depth-range-mm must be NEAR FAR with 0 < NEAR < FAR, got {depth_range_mm}")
     if folds < 0 or folds == 1:
         raise InputError(f"--folds must be 0 (no cross-validation) or at least 2, got {folds}")
+    if select not in ("best", "first"):
+        raise InputError(f"--select must be best or first, got {select!r}")
     if out.is_dir() or not out.parent.is_dir():
         raise InputError(f"cannot write {out}: " + ("it is a folder" if out.is_dir() else "no such folder"))
     sets = [load_coco(coco_path(d)) for d in data]
@@ -72,50 +80,75 @@ def fit_nir(
     if not len(ds):
         raise InputError("the data holds no images")
     fx = read_calibration(calib).left.fx if calib is not None else 2500.0
-    seg = NirSegmenter(NirConfig(acceptance=None), scale=ScaleHint(fx, tuple(depth_range_mm)))
-    Bs, ys, cas, larva, groups = [], [], [], [], []
-    n_gt = 0
+    cands_cfg = dict(BEST_CANDIDATES if select == "best" else FIRST_CANDIDATES)
+    seg = NirSegmenter(NirConfig(acceptance=None, **cands_cfg), scale=ScaleHint(fx, tuple(depth_range_mm)))
+    own = NirConfig()                        # the hand-set rule is reported on nir's own candidates
+    Bs, ys, cas, larva, groups, nirs, untrimmed, image, empty = [], [], [], [], [], [], [], [], []
+    n_gt = n_empty = 0
     with progress_bar("candidates", len(ds)) as advance:
         for s in ds.samples:
             masks = s.masks()
             masks = masks[masks.any(axis=(1, 2))]
-            B, y, _, c, k = candidate_rows(seg, s.load_image(), masks)
+            cands = seg.candidates(s.load_image())
+            B, y, _, c, k = label_candidates(seg, cands, masks)
             Bs.append(B)
             ys.append(y)
             cas.append(c)
             larva.append(np.where(k >= 0, k + n_gt, -1))
             groups += [s.source] * len(y)
+            image += [len(Bs)] * len(y)
+            empty += [not len(masks)] * len(y)
+            n_empty += not len(masks)
+            nirs += [ft.get("refine_fraction", own.refine_fractions[0]) == own.refine_fractions[0]
+                     and ft.get("open_fraction", own.open_fractions[0]) == own.open_fractions[0] for _, ft in cands]
+            untrimmed += [ft.get("untrimmed", inst) for inst, ft in cands]
             n_gt += len(masks)
             advance()
     B, y, cascade, groups = np.concatenate(Bs), np.concatenate(ys), np.concatenate(cas), np.asarray(groups)
-    larva = np.concatenate(larva)
+    larva, nirs, image, empty = np.concatenate(larva), np.asarray(nirs, bool), np.asarray(image), np.asarray(empty, bool)
     if y.all() or not y.any():
         raise InputError(f"{len(y)} candidates, {int(y.sum())} of them larvae: need both to fit")
     kw = dict(degree=degree, lam=lam, threshold=threshold)
-    report = {"images": len(ds), "larvae": n_gt, "candidates": int(len(y)), "larva_candidates": int(y.sum()),
-              "hand_set_rule": _counts(cascade, y, larva, n_gt)}
+    report = {"images": len(ds), "empty_frames": n_empty, "larvae": n_gt, "candidates": int(len(y)),
+              "larva_candidates": int(y.sum()),
+              "larvae_with_a_candidate": int(len(np.unique(larva[y]))),
+              "hand_set_rule": _counts(cascade & nirs, y, larva, n_gt, empty)}
+
+    def chosen(p):
+        """What `nir` keeps with these probabilities: above the threshold, and for 'best' not suppressed."""
+        accept = np.nan_to_num(p) >= threshold
+        if select == "best":
+            for g in np.unique(image[accept]):
+                idx = np.flatnonzero((image == g) & accept)
+                kept = idx[non_max_suppression([untrimmed[i] for i in idx], p[idx], seg.config.nms_overlap)]
+                accept[idx] = False
+                accept[kept] = True
+        return accept
     k = min(folds, len(np.unique(groups)))
     if folds and k < 2:
         typer.echo("cross-validation skipped: the data has one source image", err=True)
         k = 0
     if k:
         p = cross_validate(B, y, groups, folds=k, seed=seed, **kw)
-        report["cross_validated"] = _counts(np.nan_to_num(p) >= threshold, y, larva, n_gt)
+        report["cross_validated"] = _counts(chosen(p), y, larva, n_gt, empty)
     argv = sys.argv[1:]
     model = fit_acceptance(B, y, meta={
         "command": "pestloc " + " ".join(argv) if "fit-nir" in argv else "pestloc fit-nir",
         "data": [str(d) for d in data], "focal_px": fx, "depth_range_mm": list(depth_range_mm), "lam": lam,
-        "folds": k, "seed": seed, "date": datetime.date.today().isoformat(), "report": report}, **kw)
+        "folds": k, "seed": seed, "date": datetime.date.today().isoformat(), "report": report},
+        candidates=cands_cfg, **kw)
     try:
         model.save(out)
     except OSError as e:
         raise InputError(f"cannot write {out}: {e.strerror or e}") from None
-    typer.echo(f"{len(ds)} images, {n_gt} larvae, {len(y)} shape-passing candidates ({int(y.sum())} larvae)")
+    typer.echo(f"{len(ds)} images, {n_gt} larvae, {len(y)} shape-passing candidates ({int(y.sum())} larvae; "
+               f"{report['larvae_with_a_candidate']} larvae have one)")
     typer.echo(f"{'rule (one detection per larva)':<32}{'TP':>6}{'FP':>6}{'FN':>6}{'precision':>11}{'recall':>8}"
-               f"{'F1':>7}")
+               f"{'F1':>7}{f'FP on {n_empty} empty frames':>27}")
     rows = [("hand-set thresholds", report["hand_set_rule"])]
     if "cross_validated" in report:
         rows.append((f"learned, {k}-fold CV", report["cross_validated"]))
     for name, r in rows:
-        typer.echo(f"{name:<32}{r['tp']:>6}{r['fp']:>6}{r['fn']:>6}{r['precision']:>11.3f}{r['recall']:>8.3f}{r['f1']:>7.3f}")
+        typer.echo(f"{name:<32}{r['tp']:>6}{r['fp']:>6}{r['fn']:>6}{r['precision']:>11.3f}{r['recall']:>8.3f}{r['f1']:>7.3f}"
+                   f"{r['fp_on_empty_frames']:>27}")
     typer.echo(f"wrote {out}")

@@ -44,7 +44,7 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         from ..segmentation.base import ScaleHint
         from ..segmentation.nir import NirConfig, NirSegmenter
         model = shipped_acceptance() if nir_acceptance == "shipped" else AcceptanceModel.load(nir_acceptance)
-        seg = NirSegmenter(NirConfig(acceptance=model), scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
+        seg = NirSegmenter(NirConfig().with_acceptance(model), scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
     return Locator(rig, segmenter=seg, config=cfg, robot_from_camera=robot), segmenter == "truth"
 
 

@@ -50,6 +50,11 @@ from .base import ScaleHint
 BASE_FEATURES = ("log_area_mm2", "log_width_mm", "log_elongation", "level", "median_darkness",
                  "darkness_std", "log_texture", "edge_sharpness", "width_cv", "shading")
 _FORMAT = "pestloc.nir_acceptance/1"
+# the candidate settings of `NirConfig` a model is fitted on and applied with (`NirConfig.with_acceptance`)
+CANDIDATE_KEYS = ("refine_fractions", "open_fractions", "select")
+FIRST_CANDIDATES = {"refine_fractions": (0.5,), "open_fractions": (0.6,), "select": "first"}  # files without
+                                          # "candidates" (session 19's) were fitted on NirConfig's defaults
+BEST_CANDIDATES = {"refine_fractions": (0.4, 0.5), "open_fractions": (0.0, 0.6), "select": "best"}
 _TEXTURE_FLOOR = 1e-3
 
 
@@ -87,8 +92,18 @@ class AcceptanceModel:
     threshold: float = 0.7
     degree: int = 2
     meta: dict = field(default_factory=dict, compare=False)
+    candidates: dict = field(default_factory=lambda: dict(FIRST_CANDIDATES))
 
     def __post_init__(self) -> None:
+        c = self.candidates
+        try:
+            c = {"refine_fractions": tuple(float(v) for v in c["refine_fractions"]),
+                 "open_fractions": tuple(float(v) for v in c["open_fractions"]), "select": str(c["select"])}
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"`candidates` must give {', '.join(CANDIDATE_KEYS)}, got {c!r}") from None
+        if c["select"] not in ("first", "best") or not c["refine_fractions"] or not c["open_fractions"]:
+            raise ValueError(f"`candidates` must give fractions and a select of 'first' or 'best', got {c!r}")
+        object.__setattr__(self, "candidates", c)
         nb = len(BASE_FEATURES)
         n = nb if self.degree == 1 else nb + nb * (nb + 1) // 2
         if self.degree not in (1, 2):
@@ -123,7 +138,9 @@ class AcceptanceModel:
         return {"format": _FORMAT, "features": list(BASE_FEATURES), "degree": self.degree,
                 "threshold": self.threshold, "base_mean": list(self.base_mean), "base_std": list(self.base_std),
                 "mean": list(self.mean), "std": list(self.std), "coef": list(self.coef),
-                "intercept": self.intercept, "meta": self.meta}
+                "intercept": self.intercept,
+                "candidates": {k: list(v) if isinstance(v, tuple) else v for k, v in self.candidates.items()},
+                "meta": self.meta}
 
     @classmethod
     def from_dict(cls, d: Any, *, name: str = "acceptance model") -> AcceptanceModel:
@@ -136,7 +153,8 @@ class AcceptanceModel:
         try:
             return cls(tuple(map(float, d["base_mean"])), tuple(map(float, d["base_std"])),
                        tuple(map(float, d["mean"])), tuple(map(float, d["std"])), tuple(map(float, d["coef"])),
-                       float(d["intercept"]), float(d["threshold"]), int(d["degree"]), dict(d.get("meta") or {}))
+                       float(d["intercept"]), float(d["threshold"]), int(d["degree"]), dict(d.get("meta") or {}),
+                       d.get("candidates") or dict(FIRST_CANDIDATES))
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"{name}: malformed model ({type(e).__name__}: {e})") from None
 
@@ -164,13 +182,15 @@ def shipped_acceptance() -> AcceptanceModel:
 
 
 def fit_acceptance(B: NDArray, labels: NDArray, *, degree: int = 2, lam: float = 3e-4,
-                   threshold: float = 0.7, meta: dict | None = None) -> AcceptanceModel:
+                   threshold: float = 0.7, meta: dict | None = None,
+                   candidates: dict | None = None) -> AcceptanceModel:
     """Fit an `AcceptanceModel` to base features ``(N, 10)`` and bool labels (larva or not).
 
     Minimises the mean logistic loss plus ``lam`` times the squared norm of
     the coefficients (the intercept is not penalised), on standardised
     features. ``meta`` is kept in the model, with whether the optimiser
-    converged (``converged``, ``iterations``).
+    converged (``converged``, ``iterations``); ``candidates`` records the
+    candidate settings the rows came from (default `FIRST_CANDIDATES`).
     """
     from scipy.optimize import minimize
     B = np.asarray(B, np.float64).reshape(-1, len(BASE_FEATURES))
@@ -202,7 +222,7 @@ def fit_acceptance(B: NDArray, labels: NDArray, *, degree: int = 2, lam: float =
     w = res.x
     info = {**(meta or {}), "converged": bool(res.success), "iterations": int(res.nit)}
     return AcceptanceModel(tuple(bm), tuple(bs), tuple(qm), tuple(qs), tuple(w[:-1]), float(w[-1]),
-                           threshold, degree, info)
+                           threshold, degree, info, dict(candidates or FIRST_CANDIDATES))
 
 
 def candidate_rows(segmenter, image: NDArray[np.uint8], masks: NDArray[np.bool_], *, min_iou: float = 0.5):
@@ -215,7 +235,11 @@ def candidate_rows(segmenter, image: NDArray[np.uint8], masks: NDArray[np.bool_]
     accepts it, and the index of the best true mask (-1: none overlaps).
     ``masks`` is ``(n, H, W)`` bool (n may be 0: an empty frame).
     """
-    cands = segmenter.candidates(image)
+    return label_candidates(segmenter, segmenter.candidates(image), masks, min_iou=min_iou)
+
+
+def label_candidates(segmenter, cands: list, masks: NDArray[np.bool_], *, min_iou: float = 0.5):
+    """`candidate_rows` for candidates already made (``segmenter.candidates(image)``)."""
     masks = np.asarray(masks, bool)
     if masks.ndim != 3:
         raise ValueError(f"`masks` must be (n, H, W), got shape {masks.shape}")

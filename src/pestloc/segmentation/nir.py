@@ -107,6 +107,12 @@ class NirConfig:
                                           # the level; the next ones are tried when nothing passes
     open_fractions: tuple[float, ...] = (0.6,)  # opening disc / body width: cuts thin bands and necks
                                           # (0: off); the next ones are tried when nothing passes
+    select: str = "first"                 # "first": the next refine / open fraction only when nothing
+                                          # passes; "best": every combination, and of the accepted pieces
+                                          # the highest-scoring ones that do not overlap (for a learned
+                                          # acceptance, whose probability ranks them)
+    nms_overlap: float = 0.3              # "best": a piece overlapping a kept, higher-scoring one by more
+                                          # than this share of the smaller of the two is dropped
     min_part_fraction: float = 0.15       # a piece after the opening must keep this share of the area
     width_mm: tuple[float, float] = (1.0, 7.0)     # mask width (a cast shadow sliver widens it)
     length_mm: tuple[float, float] = (8.0, 45.0)
@@ -136,6 +142,15 @@ class NirConfig:
                                           # opt-in: `shipped_acceptance()` or a `pestloc fit-nir` model)
     scale: ScaleHint = field(default_factory=ScaleHint)
 
+    def with_acceptance(self, model: AcceptanceModel) -> NirConfig:
+        """This config with a learned acceptance and the candidate settings it was fitted on.
+
+        A model ranks the candidates of the refine / open fractions and the
+        ``select`` rule it was fitted with (``model.candidates``); applied to
+        another candidate set, its probabilities would mean something else.
+        """
+        return replace(self, acceptance=model, **model.candidates)
+
     def __post_init__(self) -> None:
         if not 0 < self.detect_scale <= 1:
             raise ValueError(f"`detect_scale` must be in (0, 1], got {self.detect_scale}")
@@ -162,6 +177,10 @@ class NirConfig:
             raise TypeError(f"`shadow_trim` must be a ShadowTrimConfig or None, got {type(self.shadow_trim).__name__}")
         if not (self.split_step > 1 and self.split_steps >= 0 and 0 < self.touch_width_ratio <= 1):
             raise ValueError("need `split_step` > 1, `split_steps` >= 0, 0 < `touch_width_ratio` <= 1")
+        if self.select not in ("first", "best"):
+            raise ValueError(f"`select` must be 'first' or 'best', got {self.select!r}")
+        if not 0 <= self.nms_overlap < 1:
+            raise ValueError(f"`nms_overlap` must be in [0, 1), got {self.nms_overlap}")
         if not 0 < self.min_darkness < self.max_darkness <= 1:
             raise ValueError("need 0 < `min_darkness` < `max_darkness` <= 1, "
                              f"got {self.min_darkness}, {self.max_darkness}")
@@ -277,7 +296,39 @@ class NirSegmenter:
                                            collect=collect):
                 out.append(inst)
                 self.last_features.append(feat)
+        if cfg.select == "best":
+            out, self.last_features = self._choose(out, self.last_features, collect)
         return out
+
+    def _choose(self, insts: list[Instance], feats: list[dict], collect: bool):
+        """``select="best"``: non-maximum suppression over the accepted pieces, then their shadow trim.
+
+        Every refine / open fraction has made its pieces of each seed (untrimmed,
+        ``feat["_raw"]``); the accepted ones are ranked by score and a piece
+        overlapping a kept one by more than ``nms_overlap`` of the smaller is
+        dropped (``"suppressed"``). Winners are trimmed; with `collect`, every
+        shape-passing piece is (its untrimmed instance in ``feat["untrimmed"]``).
+        """
+        cfg = self.config
+        ok = [i for i, ft in enumerate(feats) if ft["ok"]]
+        kept = {ok[k] for k in non_max_suppression([insts[i] for i in ok], [insts[i].score for i in ok],
+                                                   cfg.nms_overlap)}
+        out_i, out_f = [], []
+        for i, (inst, ft) in enumerate(zip(insts, feats)):
+            raw = ft.pop("_raw", None)
+            if ft["ok"] and i not in kept:
+                ft["ok"] = False
+                ft["suppressed"] = True
+            shaped = not ft.get("shape_only") and self._shape_ok(ft)
+            if not (ft["ok"] or self.keep_all or collect and shaped):
+                continue
+            if raw is not None and (ft["ok"] or collect and shaped):
+                if collect:
+                    ft["untrimmed"] = inst
+                inst = self._instance(*raw, ft, inst.score, trim=True)
+            out_i.append(inst)
+            out_f.append(ft)
+        return out_i, out_f
 
     def _split_big(self, d8c, comp, xy, t0, amin, amax, lmin):
         """Seeds inside a low-res component too big for one larva (larvae joined by a shadow).
@@ -346,6 +397,7 @@ class NirSegmenter:
         f, z1 = cfg.scale.focal_px, cfg.scale.depth_range_mm[1]
         amin = cfg.area_mm2[0] * (f / z1) ** 2        # as in `_shape_checks`
         first: list = []
+        best = cfg.select == "best"
         for frac in cfg.refine_fractions:
             t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio, t_min)
             n2, lab2 = cv2.connectedComponents(cv2.inRange(d, t, cfg.max_darkness), connectivity=8)
@@ -353,6 +405,11 @@ class NirSegmenter:
                 break
             on_seed = np.bincount(lab2[seed], minlength=n2)
             on_seed[0] = 0
+            if best:                                  # every fraction: the component(s) most on the seed
+                if on_seed.max() > 0:
+                    first += self._refine_at(lab2, np.flatnonzero(on_seed == on_seed.max()), d, s, bgu,
+                                             level, (X0, Y0), amin, collect, frac)
+                continue
             if frac == cfg.refine_fractions[0]:
                 chosen = np.flatnonzero(on_seed == on_seed.max())
             else:
@@ -373,7 +430,23 @@ class NirSegmenter:
                     first = found
                 if any(f["ok"] for _, f in found):
                     return found if self.keep_all or collect else [r for r in found if r[1]["ok"]]
+        if best:
+            return first if self.keep_all or collect else [r for r in first if r[1]["ok"]]
         return first if self.keep_all or collect else []
+
+    def _refine_at(self, lab2, chosen, d, s, bgu, level, xy, amin, collect, frac) -> list:
+        """``select="best"``: the pieces of components `chosen` of `lab2` at every open fraction, untrimmed."""
+        out = []
+        masks = {j: self._component_mask(lab2, j) for j in chosen}
+        memos: dict = {j: {} for j in chosen}
+        for open_fraction in self.config.open_fractions:
+            for j, ((wx, wy), mask) in masks.items():
+                if not (self.keep_all or collect) and cv2.countNonZero(mask.view(np.uint8)) < amin:
+                    continue
+                win = (slice(wy, wy + mask.shape[0]), slice(wx, wx + mask.shape[1]))
+                out += self._pieces(mask, d[win], s[win], bgu[win], level, open_fraction,
+                                    (xy[0] + wx, xy[1] + wy), collect, tag=(frac, open_fraction), memo=memos[j])
+        return out
 
     def _crop(self, grey, bg, box, seed_lr, floor):
         """Full-resolution arrays of a low-res seed's box, padded by half the widest body.
@@ -428,15 +501,23 @@ class NirSegmenter:
         comp = (lab2[y0:y1, x0:x1] == j).view(np.uint8)
         return (x0, y0), _fill_small_holes(cv2.morphologyEx(comp, cv2.MORPH_CLOSE, _DISC3))
 
-    def _pieces(self, mask, d, s, bgu, level, open_fraction, xy, collect=False) -> list:
+    def _pieces(self, mask, d, s, bgu, level, open_fraction, xy, collect=False, tag=None, memo=None) -> list:
         """(instance, features) of each piece of a closed mask after the opening (window arrays).
 
-        ``xy`` is the window's offset in the image.
+        ``xy`` is the window's offset in the image. With `tag` (``select="best"``:
+        the refine and open fractions, kept in the features) the pieces are not
+        trimmed here: `_choose` trims the ones it keeps (``feat["_raw"]``).
+        `memo`, a dict kept for one mask over several open fractions, holds
+        what does not depend on the fraction (its distances, its crossing split).
         """
         cfg = self.config
-        parts, pre = self._split(mask, open_fraction)
+        parts, pre = self._split(mask, open_fraction, memo)
         if cfg.crossing is not None:
-            bodies = split_crossing(mask, cfg.crossing)
+            if memo is None or "bodies" not in memo:
+                bodies = split_crossing(mask, cfg.crossing)
+                if memo is not None:
+                    memo["bodies"] = bodies
+            bodies = bodies if memo is None else memo["bodies"]
             if bodies is not None:
                 split = [q for b in bodies for q in self._split(b, open_fraction)[0]]
                 if all(self._shape_ok(_shape(q.view(np.uint8), level)) for q in split):
@@ -448,17 +529,24 @@ class NirSegmenter:
             feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok,
                              pre if part is mask else None)     # the unsplit mask: reuse its distances
             feat["ok"] = self._accept(feat)
-            trim = feat["ok"] or collect and not feat.get("shape_only") and self._shape_ok(feat)
-            if trim and cfg.shadow_trim is not None:
-                part, trim = trim_cast_shadow(part, d, cfg.shadow_trim)
-                feat["shadow_trim"] = trim
-            xx0, yy0, ww, hh = cv2.boundingRect(part.view(np.uint8))
             score = feat.get("acceptance")          # the learned probability, else the darkness level's
             if score is None:
                 score = float(np.clip((feat["level"] - 0.3) / 0.4, 0.0, 1.0))
-            out.append((Instance(part[yy0:yy0 + hh, xx0:xx0 + ww].copy(), (xy[0] + xx0, xy[1] + yy0), score),
-                        feat))
+            if tag is not None:
+                feat["refine_fraction"], feat["open_fraction"] = tag
+                feat["_raw"] = (part, d, xy)
+                out.append((self._instance(part, d, xy, feat, score, trim=False), feat))
+                continue
+            trim = feat["ok"] or collect and not feat.get("shape_only") and self._shape_ok(feat)
+            out.append((self._instance(part, d, xy, feat, score, trim=trim), feat))
         return out
+
+    def _instance(self, part, d, xy, feat: dict, score: float, *, trim: bool) -> Instance:
+        """The `Instance` of a window mask `part` at window offset `xy`, cast-shadow trimmed if `trim`."""
+        if trim and self.config.shadow_trim is not None:
+            part, feat["shadow_trim"] = trim_cast_shadow(part, d, self.config.shadow_trim)
+        xx0, yy0, ww, hh = cv2.boundingRect(part.view(np.uint8))
+        return Instance(part[yy0:yy0 + hh, xx0:xx0 + ww].copy(), (xy[0] + xx0, xy[1] + yy0), score)
 
     def _split_touching(self, mask: NDArray[np.bool_], d: NDArray, level: float) -> list[NDArray[np.bool_]]:
         """Split larvae lying side by side or end to end by the lighter seam between them.
@@ -494,7 +582,7 @@ class NirSegmenter:
                 return parts
         return [mask]
 
-    def _split(self, mask: NDArray[np.bool_], open_fraction: float):
+    def _split(self, mask: NDArray[np.bool_], open_fraction: float, memo: dict | None = None):
         """Open the mask with a disc of `open_fraction` of the body width; one part per big piece.
 
         Bands thinner than the body (leaf-edge shadows, veins touching the
@@ -506,8 +594,13 @@ class NirSegmenter:
         """
         cfg = self.config
         m8 = mask.view(np.uint8)
-        dist = _inner_distance(m8)
-        ridge = _ridge(dist)
+        if memo is not None and "dist" in memo:
+            dist, ridge = memo["dist"]
+        else:
+            dist = _inner_distance(m8)
+            ridge = _ridge(dist)
+            if memo is not None:
+                memo["dist"] = dist, ridge
         if open_fraction <= 0 or not ridge.any():
             return [mask], (dist, ridge, None)
         half = float(_median(dist[ridge]))
@@ -567,7 +660,7 @@ class NirSegmenter:
                 checks.update(self._appearance_checks(ft))
             elif all(checks.values()):
                 checks["acceptance"] = self._acceptance(ft) >= cfg.acceptance.threshold
-        bad = [k for k, v in checks.items() if not v]
+        bad = [k for k, v in checks.items() if not v] + (["suppressed"] if ft.get("suppressed") else [])
         return bad or (["appearance_skipped"] if ft.get("shape_only") else [])
 
     def _appearance_checks(self, ft: dict) -> dict[str, bool]:
@@ -581,6 +674,37 @@ class NirSegmenter:
                 "body_cue": ft["shading"] >= cfg.cue_min_shading or ft["texture"] >= cfg.cue_min_texture,
                 "width_cv": ft["width_cv"] <= cfg.max_width_cv,
                 "edge_sharpness": ft["edge_sharpness"] >= cfg.min_edge_sharpness}
+
+
+def non_max_suppression(instances: list[Instance], scores, max_overlap: float) -> list[int]:
+    """Indices of `instances` kept, highest score first: each overlaps no kept one by more than `max_overlap`.
+
+    The overlap of two masks is their intersection over the smaller one's
+    area. Ties keep the earlier instance.
+
+    >>> a = Instance(np.ones((4, 4), bool), (0, 0), 0.9)
+    >>> b = Instance(np.ones((4, 4), bool), (2, 0), 0.8)     # half of it on `a`
+    >>> non_max_suppression([a, b], [0.9, 0.8], 0.3), non_max_suppression([a, b], [0.9, 0.8], 0.5)
+    ([0], [0, 1])
+    """
+    order = sorted(range(len(instances)), key=lambda i: -float(scores[i]))
+    areas = [int(np.count_nonzero(m.mask)) for m in instances]
+    kept: list[int] = []
+    for i in order:
+        a = instances[i]
+        (ax, ay), (ah, aw) = a.offset_xy, a.mask.shape
+        for k in kept:
+            b = instances[k]
+            (bx, by), (bh, bw) = b.offset_xy, b.mask.shape
+            x0, y0, x1, y1 = max(ax, bx), max(ay, by), min(ax + aw, bx + bw), min(ay + ah, by + bh)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            inter = np.count_nonzero(a.mask[y0 - ay:y1 - ay, x0 - ax:x1 - ax] & b.mask[y0 - by:y1 - by, x0 - bx:x1 - bx])
+            if inter > max_overlap * max(min(areas[i], areas[k]), 1):
+                break
+        else:
+            kept.append(i)
+    return kept
 
 
 def _components(mask01: NDArray[np.uint8], values: NDArray[np.uint8]):
@@ -752,12 +876,13 @@ def learned_nir(config: NirConfig | None = None, *, scale: ScaleHint | None = No
                 keep_all: bool = False) -> NirSegmenter:
     """`NirSegmenter` with the shipped learned acceptance (``--segmenter nir-learned``; docs/segmentation.md).
 
-    A `config` that has its own ``acceptance`` keeps it.
+    A `config` that has its own ``acceptance`` keeps it (and its candidate
+    settings); otherwise the shipped model's are applied (`NirConfig.with_acceptance`).
     """
     from .acceptance import shipped_acceptance
     cfg = config or NirConfig()
     if cfg.acceptance is None:
-        cfg = replace(cfg, acceptance=shipped_acceptance())
+        cfg = cfg.with_acceptance(shipped_acceptance())
     return NirSegmenter(cfg, scale=scale, keep_all=keep_all)
 
 
