@@ -20,11 +20,14 @@ the continuation check (``LocatorConfig.continuation_check``, off by default;
 and with ``--maskrcnn``, with and without growing its box-cut mask ends, and
 with the continuation check). ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
-so that timings on a loaded machine compare. ``nir-learned`` is `nir` with
-the shipped learned acceptance in place of its hand-set appearance thresholds
-(``--segmenter nir-learned``, opt-in). Tuning used seeds
-0-39 (the learned acceptance: generator seeds 5000-5159, 6000-6031 and
-7000-7059); report on 1000+.
+so that timings on a loaded machine compare. ``nir`` accepts its candidates
+by the shipped learned model (the default since session 20);
+``nir-thresholds`` is `nir` with its hand-set appearance thresholds (the
+default before); ``--nir-acceptance MODEL.json`` adds a row ``nir-model``
+for a model of `pestloc fit-nir` (e.g. one fitted with ``--select best``).
+Tuning used seeds 0-39 (the learned acceptance: generator seeds 5000-5159,
+6000-6031 and 7000-7059); report on 1000-1109 and, fresh in session 20,
+``--seeds 1200 1310 --empty 100 --empty-seed 2200``.
 """
 
 from __future__ import annotations
@@ -127,6 +130,8 @@ def main() -> None:
                     help="first and last+1 seed (default: 110 scenes, 312 larvae on default)")
     ap.add_argument("--empty", type=int, default=60, help="empty default frames (seeds --empty-seed+)")
     ap.add_argument("--empty-seed", type=int, default=2000, help="first seed of the empty frames")
+    ap.add_argument("--nir-acceptance", type=Path, default=None, metavar="MODEL.json",
+                    help="also score `nir` with this `pestloc fit-nir` model (row nir-model)")
     ap.add_argument("--colour", type=int, default=30, help="colour scenes for hsv (seeds 3000+)")
     ap.add_argument("--roi", type=int, nargs=4, default=(768, 512, 1536, 1024))
     ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache"))
@@ -147,10 +152,14 @@ def main() -> None:
     from pestloc.synthetic import PRESETS, default_calibration, make_scene
 
     cal = default_calibration(rng=0)
-    from pestloc.segmentation.nir import NirConfig, learned_nir
+    from pestloc.segmentation.nir import NirConfig, threshold_nir
     hint = ScaleHint(cal.left.fx, (400.0, 600.0))
-    segs = {"otsu": OtsuSegmenter(), "nir": NirSegmenter(scale=hint),
-            "nir-learned": learned_nir(scale=hint)}          # the learned acceptance (opt-in)
+    segs = {"otsu": OtsuSegmenter(), "nir": NirSegmenter(scale=hint),     # the shipped learned acceptance
+            "nir-thresholds": threshold_nir(scale=hint)}                 # the hand-set thresholds
+    if args.nir_acceptance is not None:
+        from pestloc.segmentation.acceptance import AcceptanceModel
+        segs["nir-model"] = NirSegmenter(NirConfig().with_acceptance(AcceptanceModel.load(args.nir_acceptance)),
+                                         scale=hint)
     if args.compare_nir is not None:
         import importlib.util
         import sys
@@ -176,7 +185,7 @@ def main() -> None:
     full = make_scene(PRESETS["default"], calib=cal, rng=5000, n_larvae=5, right=False).left
     full_bgr = cv2.cvtColor(full, cv2.COLOR_GRAY2BGR)
 
-    hdr = (f"{'segmenter':<11} {'set':<8} {'n':>3} {'F1':>6} {'prec':>6} {'rec':>6} {'mIoU':>5} {'ovl':>6}  "
+    hdr = (f"{'segmenter':<14} {'set':<8} {'n':>3} {'F1':>6} {'prec':>6} {'rec':>6} {'mIoU':>5} {'ovl':>6}  "
            f"{'FP by distractor kind (a FP may touch several)':<48}")
     print(hdr)
     rows = [(n, s, d) for n, s in segs.items() for d in ("default", "hard")] + [("hsv", HsvSegmenter(), "colour")]
@@ -199,16 +208,16 @@ def main() -> None:
         aps = f" {fmt(r['seg'])}" if args.ap and r["seg"] else ""
         if r["seg_ranked"]:
             aps += f" | all scored detections (COCO): {fmt(r['seg_ranked'])}"
-        print(f"{name:<11} {dname:<8} {len(scenes):>3} {det['f1'] or 0:>6.3f} {det['precision'] or 0:>6.3f} "
+        print(f"{name:<14} {dname:<8} {len(scenes):>3} {det['f1'] or 0:>6.3f} {det['precision'] or 0:>6.3f} "
               f"{det['recall'] or 0:>6.3f} {r['miou']:>5.2f} {r['ovl'][0]:>3}/{r['ovl'][1]:<2}  "
               f"fp {det['fp']}: {kinds}{aps}")
     for name, seg in segs.items():
         fps = sum(len(seg.segment(s["left"])) for s in empty)
-        print(f"{name:<11} empty    {len(empty):>3} FPs {fps} ({fps / max(len(empty), 1):.2f} per frame)")
+        print(f"{name:<14} empty    {len(empty):>3} FPs {fps} ({fps / max(len(empty), 1):.2f} per frame)")
     timed = [(name, seg, full_bgr if name == "hsv" else full)
              for name, seg in list(segs.items()) + [("hsv", HsvSegmenter())]]
     for (name, _, _), ms in zip(timed, _time_interleaved([(seg, img) for _, seg, img in timed])):
-        print(f"{name:<11} full 3072x2048 frame: {ms:.1f} ms "
+        print(f"{name:<14} full 3072x2048 frame: {ms:.1f} ms "
               f"(median of 7, interleaved, {args.threads} OpenCV threads)")
     if args.stereo:
         from pestloc.pipeline import Locator, LocatorConfig
@@ -229,10 +238,13 @@ def main() -> None:
         loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), continuation_check=True))
         _print_3d("nir, continuation check on", scenes,
                   [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
-        for check in (False, True):
-            loc = Locator(rig, segmenter=segs["nir-learned"], config=replace(LocatorConfig(), continuation_check=check))
-            _print_3d("nir-learned" + (", continuation check on" if check else ""), scenes,
-                      [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
+        for name in ("nir-thresholds", "nir-model"):
+            for check in (False, True):
+                if name not in segs:
+                    continue
+                loc = Locator(rig, segmenter=segs[name], config=replace(LocatorConfig(), continuation_check=check))
+                _print_3d(name + (", continuation check on" if check else ""), scenes,
+                          [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
         untrimmed = NirSegmenter(NirConfig(shadow_trim=None), scale=hint)
         loc = Locator(rig, segmenter=untrimmed)
         _print_3d("nir, no shadow trim", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])

@@ -14,7 +14,7 @@ from pestloc.segmentation.acceptance import (BASE_FEATURES, FIRST_CANDIDATES, BE
                                              base_features, candidate_rows, cross_validate, fit_acceptance,
                                              shipped_acceptance)
 from pestloc.segmentation.base import ScaleHint
-from pestloc.segmentation.nir import NirConfig, NirSegmenter, non_max_suppression
+from pestloc.segmentation.nir import NirConfig, NirSegmenter, non_max_suppression, threshold_nir
 from pestloc.types import Instance
 from pestloc.synthetic import PRESETS, default_calibration, make_scene
 
@@ -147,10 +147,12 @@ def test_select_best_keeps_one_piece_per_larva(scene):
         NirConfig(nms_overlap=1.0)
 
 
-def test_shipped_model_is_opt_in():
+def test_shipped_model_is_the_default():
     m = shipped_acceptance()
-    assert NirConfig().acceptance is None                  # the hand-set thresholds stay the default
-    assert NirConfig(acceptance=m).acceptance == m
+    assert NirConfig().acceptance is m                     # the default since session 20
+    assert NirConfig(acceptance=None).acceptance is None   # the hand-set thresholds
+    assert NirConfig().select == m.candidates["select"] == "first"    # fitted on nir's own candidates
+    assert threshold_nir().config.acceptance is None and threshold_nir().config == NirConfig(acceptance=None)
     assert m.degree == 2 and m.threshold == 0.7
     assert m.meta["report"]["cross_validated"]["f1"] > m.meta["report"]["hand_set_rule"]["f1"]
     with pytest.raises(TypeError, match="AcceptanceModel"):
@@ -163,11 +165,18 @@ def test_nir_learned_is_a_registry_name():
     from pestloc.segmentation import get
     seg = get("nir-learned", scale=SCALE)
     assert isinstance(seg, NirSegmenter) and seg.config.acceptance == shipped_acceptance()
+    assert seg.config == get("nir", scale=SCALE).config          # the same since session 20
+    hand = get("nir-thresholds", scale=SCALE)
+    assert hand.config.acceptance is None and hand.config.scale == SCALE
+    assert get("nir-thresholds", config=NirConfig(acceptance=fit_acceptance(*_toy(80)))).config.acceptance is None
     assert seg.config.scale == SCALE
     own = fit_acceptance(*_toy(80))
     assert get("nir-learned", config=NirConfig(acceptance=own)).config.acceptance is own
     loc = Locator(StereoRig.from_calibration(CAL, warn=False), segmenter="nir-learned")
     assert loc.segmenter.config.acceptance == shipped_acceptance()
+    assert loc.segmenter.config.scale == ScaleHint(CAL.left.fx, loc.config.depth_range_mm)
+    loc = Locator(StereoRig.from_calibration(CAL, warn=False), segmenter="nir-thresholds")
+    assert loc.segmenter.config.acceptance is None
     assert loc.segmenter.config.scale == ScaleHint(CAL.left.fx, loc.config.depth_range_mm)
 
 
@@ -228,8 +237,8 @@ def test_candidate_rows_label_against_the_true_masks(scene):
     assert B.shape == (len(y), len(BASE_FEATURES)) and np.all(np.isfinite(B))
     assert y.sum() >= 2 and np.all((iou >= 0) & (iou <= 1)) and np.array_equal(y, iou >= 0.5)
     assert np.all(match[y] >= 0) and len(set(match[y])) == y.sum()    # each hit on its own larva here
-    # the hand-set rule's accepted candidates are exactly `segment`'s output (the default rule)
-    assert cascade.sum() == len(seg.segment(scene.left)) == len(NirSegmenter(scale=SCALE).segment(scene.left))
+    # the hand-set rule's accepted candidates are exactly `segment`'s output under that rule
+    assert cascade.sum() == len(seg.segment(scene.left)) == len(threshold_nir(scale=SCALE).segment(scene.left))
     _, y0, iou0, _, m0 = candidate_rows(seg, scene.left, np.zeros((0,) + scene.left.shape, bool))
     assert not y0.any() and not iou0.any() and np.all(m0 == -1)
     with pytest.raises(ValueError, match="n, H, W"):

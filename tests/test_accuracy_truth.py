@@ -178,9 +178,9 @@ def test_3d_error_with_nir_masks_and_the_shadow_trim(ci_scenes):
     E0, iou0 = _nir_records(ci_scenes, NirConfig(shadow_trim=None))
     assert len(E) >= 14 and len(E0) >= 14
     mean, mean0 = np.abs(E).mean(axis=0), np.abs(E0).mean(axis=0)
-    # measured (17 larvae): trimmed 0.072 / 0.120 / 0.204 mm, max 3D 0.65 mm, mask IoU 0.914;
-    # untrimmed 0.269 / 0.365 / 0.220 mm, max 1.88 mm, IoU 0.835. Held-out seeds 1000-1059 (78 larvae):
-    # 0.149 / 0.148 / 0.204 mm (docs/segmentation.md)
+    # measured (17 larvae, the learned acceptance and the hand-set thresholds alike): trimmed 0.074 / 0.133 /
+    # 0.204 mm, max 3D 0.65 mm, mask IoU 0.914; untrimmed 0.269 / 0.365 / 0.220 mm, max 1.88 mm, IoU 0.835.
+    # Larger held-out sets: docs/segmentation.md
     assert mean[0] <= 0.15 and mean[1] <= 0.2 and mean[2] <= 0.3, mean
     assert np.linalg.norm(E, axis=1).max() <= 1.2
     assert mean[:2].sum() <= 0.5 * mean0[:2].sum(), (mean, mean0)

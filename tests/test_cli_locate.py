@@ -211,11 +211,19 @@ def test_locate_with_a_fitted_nir_acceptance_model(tmp_path, data, capsys):
     assert main(base + ["--nir-acceptance", str(shipped), "--out", str(tmp_path / "c.json")]) == 0
     assert main(base + ["--nir-acceptance", "shipped", "--out", str(tmp_path / "f.json")]) == 0
     assert main(base + ["--segmenter", "nir-learned", "--out", str(tmp_path / "g.json")]) == 0
-    c, f, g = (json.loads((tmp_path / n).read_text())["targets"] for n in ("c.json", "f.json", "g.json"))
-    assert len(c) >= 1 and [t["mask_rle"] for t in c] == [t["mask_rle"] for t in f] == [t["mask_rle"] for t in g]
+    assert main(base + ["--out", str(tmp_path / "h.json")]) == 0           # nir: the shipped model by default
+    c, f, g, h = (json.loads((tmp_path / n).read_text())["targets"] for n in ("c.json", "f.json", "g.json", "h.json"))
+    assert len(c) >= 1
+    assert [t["mask_rle"] for t in c] == [t["mask_rle"] for t in f] == [t["mask_rle"] for t in g] == [
+        t["mask_rle"] for t in h]
+    assert main(base + ["--segmenter", "nir-thresholds", "--out", str(tmp_path / "i.json")]) == 0
+    assert isinstance(json.loads((tmp_path / "i.json").read_text())["targets"], list)
     assert all(0 <= t["score"] <= 1 for t in c)
     capsys.readouterr()
     assert main(base + ["--nir-acceptance", str(tmp_path / "none.json"), "--out", str(tmp_path / "d.json")]) == 2
     _one_line_error(capsys, "none.json")
     assert main(base + ["--segmenter", "otsu", "--nir-acceptance", str(shipped), "--out", str(tmp_path / "e.json")]) == 2
+    _one_line_error(capsys, "--nir-acceptance")
+    assert main(base + ["--segmenter", "nir-thresholds", "--nir-acceptance", str(shipped),
+                        "--out", str(tmp_path / "e.json")]) == 2
     _one_line_error(capsys, "--nir-acceptance")

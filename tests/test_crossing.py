@@ -111,8 +111,10 @@ def test_nir_finds_both_larvae_of_an_x():
         img[t] = ((45 + 50 * dt / dt.max()) * stripes + rng.normal(0, 3, img.shape))[t]
     img = cv2.GaussianBlur(img, (0, 0), 0.8).astype(np.uint8)
     scale = ScaleHint(2500.0, (400.0, 600.0))
-    on = NirSegmenter(scale=scale).segment(img)
-    off = NirSegmenter(replace(NirConfig(), crossing=None), scale=scale).segment(img)
+    # the split is tested under the hand-set rule: this toy image (a flat grey leaf, two tubes) is far from
+    # the generator scenes the learned acceptance was fitted on
+    on = NirSegmenter(replace(NirConfig(), acceptance=None), scale=scale).segment(img)
+    off = NirSegmenter(replace(NirConfig(), crossing=None, acceptance=None), scale=scale).segment(img)
 
     def full(i):
         m = np.zeros(img.shape, bool)

@@ -22,7 +22,7 @@ ROI = (1152, 768, 768, 512)          # x, y, w, h of the 3072x2048 sensor, full 
 BIG_ROI = (768, 512, 1536, 1024)
 CAL = default_calibration(rng=0)
 SCALE = ScaleHint(CAL.left.fx, (400.0, 600.0))
-NIR_DEFAULT_F1 = 0.58  # measured 0.65 on `default_set` (0.78 on 60 larger scenes, see docs)
+NIR_DEFAULT_F1 = 0.66  # measured 0.74 on `default_set` (the hand-set thresholds 0.73; see docs for larger sets)
 
 
 def _scenes(cfg, seeds, n_larvae):
@@ -71,7 +71,7 @@ def test_nir_f1_on_default_scenes(default_set):
 
 
 def test_nir_beats_plain_otsu_on_default(default_set):
-    # measured: nir 0.65 (3 FP), otsu 0.38 (27 FP)
+    # measured: nir 0.74 (1 FP), otsu 0.38 (27 FP)
     f_nir, fp_nir = _f1(default_set, NirSegmenter(scale=SCALE))
     f_otsu, fp_otsu = _f1(default_set, OtsuSegmenter())
     assert f_nir >= f_otsu + 0.15
@@ -79,7 +79,7 @@ def test_nir_beats_plain_otsu_on_default(default_set):
 
 
 def test_nir_no_false_positives_on_empty_frames():
-    # measured: 0 FPs on seeds 300-307 (3 over 60 larger frames, see docs)
+    # measured: 0 FPs on seeds 300-307, also with the hand-set thresholds (larger sets: docs)
     empty = _scenes(PRESETS["default"], range(300, 304), 0)
     assert all(not sc.gt["larvae"] for sc in empty)
     seg = get("nir", scale=SCALE)
@@ -90,7 +90,7 @@ def test_nir_no_false_positives_on_empty_frames():
 def test_nir_beats_otsu_on_hard(hard_set):
     f_nir, fp_nir = _f1(hard_set, NirSegmenter(scale=SCALE))
     f_otsu, fp_otsu = _f1(hard_set, OtsuSegmenter())
-    # measured: nir 0.18 (0 FP), otsu 0.02 (76 FP); on 60 scenes (seeds 1000-1059) 0.30 vs 0.05
+    # measured: nir 0.26 (0 FP; the hand-set thresholds 0.18), otsu 0.02 (76 FP); larger sets: docs
     assert f_nir - f_otsu >= 0.10
     assert fp_nir <= fp_otsu / 5
 

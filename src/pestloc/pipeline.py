@@ -178,7 +178,7 @@ class Locator:
         self.config = config
         if isinstance(segmenter, str):
             kwargs = {}
-            if segmenter in ("nir", "nir-learned", "maskrcnn"):
+            if segmenter in ("nir", "nir-learned", "nir-thresholds", "maskrcnn"):
                 kwargs["scale"] = ScaleHint(rig.calibration.left.fx, config.depth_range_mm)
             segmenter = get_segmenter(segmenter, **kwargs)
         self.segmenter = segmenter

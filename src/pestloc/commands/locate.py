@@ -27,7 +27,7 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
     from ..segmentation import available
     if segmenter not in available():
         raise InputError(f"--segmenter must be one of {sorted(available())}, got {segmenter!r}")
-    if nir_acceptance is not None and segmenter not in ("nir", "nir-learned"):
+    if nir_acceptance is not None and segmenter not in ("nir", "nir-learned"):   # not nir-thresholds
         raise InputError(f"--nir-acceptance is for --segmenter nir or nir-learned, not {segmenter}")
     rig = StereoRig.from_calibration(io.read_calibration(calib))
     try:
@@ -75,8 +75,10 @@ def locate(
     right: str = typer.Argument(..., help="Right image, or a folder / quoted glob of right images."),
     calib: Path = typer.Option(..., "--calib", help="Calibration JSON (or OpenCV YAML)."),
     out: Path = typer.Option(..., "--out", help="RESULT.json for one pair; a folder for many."),
-    segmenter: str = typer.Option("nir", "--segmenter", help="nir (default), nir-learned (nir with the learned "
-                                  "acceptance), maskrcnn, otsu, hsv or truth (the scene's left_instances.png)."),
+    segmenter: str = typer.Option("nir", "--segmenter", help="nir (default: learned acceptance of its candidates), "
+                                  "nir-thresholds (nir with its hand-set thresholds, the default before "
+                                  "session 20), maskrcnn, otsu, hsv or truth (the scene's left_instances.png); "
+                                  "nir-learned is nir."),
     depth_range_mm: tuple[float, float] = typer.Option((400.0, 600.0), "--depth-range-mm"),
     workspace_mm: tuple[float, float, float, float] = typer.Option(
         None, "--workspace-mm", help="XMIN XMAX YMIN YMAX in the left camera frame, mm."),
@@ -94,8 +96,8 @@ def locate(
              "fewer wrong shots, fewer shots (docs/pipeline.md)."),
     nir_acceptance: str = typer.Option(
         None, "--nir-acceptance",
-        help="Accept nir candidates by a learned model instead of the hand-set thresholds: a `pestloc fit-nir` "
-             "JSON, or 'shipped' (fitted on generator scenes; a file named so: ./shipped)."),
+        help="Accept nir candidates by this learned model: a `pestloc fit-nir` JSON, or 'shipped' (the default "
+             "model, fitted on generator scenes; a file named so: ./shipped)."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,

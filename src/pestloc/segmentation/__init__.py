@@ -1,7 +1,7 @@
 """Segmentation backends behind one small protocol, selected by name.
 
 >>> sorted(available())
-['hsv', 'maskrcnn', 'nir', 'nir-learned', 'otsu', 'truth']
+['hsv', 'maskrcnn', 'nir', 'nir-learned', 'nir-thresholds', 'otsu', 'truth']
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from .base import ScaleHint, Segmenter
 _BACKENDS = {
     "nir": "pestloc.segmentation.nir:NirSegmenter",
     "nir-learned": "pestloc.segmentation.nir:learned_nir",
+    "nir-thresholds": "pestloc.segmentation.nir:threshold_nir",
     "otsu": "pestloc.segmentation.nir:OtsuSegmenter",
     "hsv": "pestloc.segmentation.hsv:HsvSegmenter",
     "truth": "pestloc.segmentation.truth:TruthSegmenter",

@@ -137,9 +137,11 @@ class NirConfig:
     min_edge_sharpness: float = 0.19      # boundary gradient / contrast (shadows are soft)
     shadow_trim: ShadowTrimConfig | None = field(default_factory=ShadowTrimConfig)  # accepted masks lose
                                           # the larva's cast shadow (segmentation/shadow.py); None: off
-    acceptance: AcceptanceModel | None = None  # a learned acceptance of shape-passing candidates in place of
-                                          # the appearance thresholds above (segmentation/acceptance.py;
-                                          # opt-in: `shipped_acceptance()` or a `pestloc fit-nir` model)
+    acceptance: AcceptanceModel | None = field(default_factory=lambda: _shipped_acceptance())
+                                          # the learned acceptance of shape-passing candidates, in place of
+                                          # the appearance thresholds above (segmentation/acceptance.py): the
+                                          # shipped model by default (session 20), a `pestloc fit-nir` model,
+                                          # or None for the hand-set thresholds (``nir-thresholds``)
     scale: ScaleHint = field(default_factory=ScaleHint)
 
     def with_acceptance(self, model: AcceptanceModel) -> NirConfig:
@@ -872,18 +874,29 @@ def _features(mask: NDArray[np.bool_], d: NDArray, s: NDArray, bgu: NDArray, lev
                 texture=texture, edge_sharpness=sharp, width_cv=wcv, shading=shading)
 
 
+def _shipped_acceptance() -> AcceptanceModel:
+    from .acceptance import shipped_acceptance
+    return shipped_acceptance()
+
+
 def learned_nir(config: NirConfig | None = None, *, scale: ScaleHint | None = None,
                 keep_all: bool = False) -> NirSegmenter:
-    """`NirSegmenter` with the shipped learned acceptance (``--segmenter nir-learned``; docs/segmentation.md).
+    """`NirSegmenter` with a learned acceptance (``--segmenter nir-learned``, the same as ``nir`` since session 20).
 
     A `config` that has its own ``acceptance`` keeps it (and its candidate
-    settings); otherwise the shipped model's are applied (`NirConfig.with_acceptance`).
+    settings); one without gets the shipped model's (`NirConfig.with_acceptance`).
     """
-    from .acceptance import shipped_acceptance
     cfg = config or NirConfig()
     if cfg.acceptance is None:
-        cfg = cfg.with_acceptance(shipped_acceptance())
+        cfg = cfg.with_acceptance(_shipped_acceptance())
     return NirSegmenter(cfg, scale=scale, keep_all=keep_all)
+
+
+def threshold_nir(config: NirConfig | None = None, *, scale: ScaleHint | None = None,
+                  keep_all: bool = False) -> NirSegmenter:
+    """`NirSegmenter` with the hand-set appearance thresholds (``--segmenter nir-thresholds``; the default until
+    session 19): `config` with ``acceptance=None``."""
+    return NirSegmenter(replace(config or NirConfig(), acceptance=None), scale=scale, keep_all=keep_all)
 
 
 @dataclass(frozen=True)
