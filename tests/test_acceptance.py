@@ -99,10 +99,24 @@ def test_model_records_the_candidates_it_was_fitted_on(tmp_path):
     (tmp_path / "old.json").write_text(json.dumps(d))
     old = AcceptanceModel.load(tmp_path / "old.json")
     assert old.candidates == FIRST_CANDIDATES and NirConfig().with_acceptance(old).select == "first"
-    for bad in ({"select": "all"}, {"refine_fractions": []}, {"open_fractions": "x"}):
+    for bad in ({"select": "all"}, {"refine_fractions": []}, {"open_fractions": "x"},
+                {"refine_fractions": [0.6, 0.5]}, {"refine_fractions": [1.2]}, {"open_fractions": [2.5]},
+                {"extra": 1}):
         (tmp_path / "bad.json").write_text(json.dumps({**m.to_dict(), "candidates": {**BEST_CANDIDATES, **bad}}))
         with pytest.raises(InputError, match="malformed"):
             AcceptanceModel.load(tmp_path / "bad.json")
+    for bad in (None, {}, []):                           # present but empty is not a session-19 file
+        (tmp_path / "bad.json").write_text(json.dumps({**m.to_dict(), "candidates": bad}))
+        with pytest.raises(InputError, match="malformed"):
+            AcceptanceModel.load(tmp_path / "bad.json")
+    with pytest.raises(TypeError):
+        m.candidates["select"] = "first"                  # read-only: a shipped model is shared
+    # a model applied to candidates it was not fitted on is an error, not a silent mismatch
+    with pytest.raises(ValueError, match="with_acceptance"):
+        NirConfig(acceptance=m)
+    with pytest.raises(ValueError, match="with_acceptance"):
+        replace(NirConfig(), refine_fractions=(0.4, 0.5))
+    assert hash(NirConfig()) == hash(NirConfig()) and hash(cfg) == hash(NirConfig().with_acceptance(m))
 
 
 def test_non_max_suppression_keeps_the_best_of_overlapping_masks():
@@ -141,6 +155,20 @@ def test_select_best_keeps_one_piece_per_larva(scene):
     _, y, _, _, match = candidate_rows(seg, scene.left, masks)
     hits = match[y & np.array([f["ok"] for _, f in cands])]
     assert len(hits) == len(set(hits.tolist())) >= 2           # no larva twice
+    # the memo shared by the open fractions of a mask changes nothing
+    class NoMemo(NirSegmenter):
+        def _pieces(self, *a, memo=None, **k):
+            return super()._pieces(*a, memo=None, **k)
+    plain = NoMemo(seg.config, scale=SCALE)
+    assert [(i.offset_xy, i.mask.tobytes(), i.score) for i in plain.segment(scene.left)] == [
+        (i.offset_xy, i.mask.tobytes(), i.score) for i in seg.segment(scene.left)]
+    assert plain.last_features == seg.last_features and len(seg.last_features) == len(out)
+    # keep_all: every piece, no private keys, the accepted ones exactly `segment`'s
+    diag = NirSegmenter(seg.config, keep_all=True)
+    every = diag.segment(scene.left)
+    assert len(every) > len(cands) and not any("_raw" in f for f in diag.last_features)
+    assert [(i.offset_xy, i.mask.tobytes()) for i, f in zip(every, diag.last_features) if f["ok"]] == [
+        (i.offset_xy, i.mask.tobytes()) for i in out]
     with pytest.raises(ValueError, match="select"):
         NirConfig(select="all")
     with pytest.raises(ValueError, match="nms_overlap"):
@@ -249,15 +277,20 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     data = tmp_path / "synth"
     assert main(["synth", "--out", str(data), "--scenes", "4", "--seed", "100", "--roi", *map(str, ROI),
                  "--left-only", "--no-progress"]) == 0
+    empty = tmp_path / "empty"
+    assert main(["synth", "--out", str(empty), "--scenes", "2", "--seed", "300", "--roi", *map(str, ROI),
+                 "--larvae", "0", "--left-only", "--no-progress"]) == 0
+    n_without = sum(not any(a["image_id"] == im["id"] for a in c["annotations"]) for c in (
+        json.loads(next(p.glob("coco*.json")).read_text()) for p in (data, empty)) for im in c["images"])
     out = tmp_path / "acc.json"
-    assert main(["fit-nir", str(data), "--out", str(out), "--folds", "2"]) == 0
+    assert main(["fit-nir", str(data), str(empty), "--out", str(out), "--folds", "2"]) == 0
     text = capsys.readouterr().out
     assert "hand-set thresholds" in text and "learned, 2-fold CV" in text
     m = AcceptanceModel.load(out)
     rep = m.meta["report"]
-    assert rep["images"] == 4 and rep["larvae"] >= 4 and rep["hand_set_rule"]["tp"] >= 1 and m.meta["folds"] == 2
+    assert rep["larvae"] >= 4 and rep["hand_set_rule"]["tp"] >= 1 and m.meta["folds"] == 2
     assert m.candidates == FIRST_CANDIDATES and rep["larvae"] >= rep["larvae_with_a_candidate"] >= 1
-    assert 0 <= rep["empty_frames"] < rep["images"]
+    assert rep["images"] == 6 and rep["empty_frames"] == n_without >= 2
     assert 0 <= rep["hand_set_rule"]["fp_on_empty_frames"] <= rep["hand_set_rule"]["fp"]
     best = tmp_path / "best.json"
     assert main(["fit-nir", str(data), "--out", str(best), "--folds", "2", "--select", "best"]) == 0
@@ -267,6 +300,22 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     assert mb.meta["report"]["hand_set_rule"] == rep["hand_set_rule"]
     assert mb.meta["report"]["candidates"] > rep["candidates"]
     assert mb.meta["report"]["larvae_with_a_candidate"] >= rep["larvae_with_a_candidate"]
+    # the counting rule of fit-nir (threshold, then NMS per image over the untrimmed masks) is `segment`'s
+    from pestloc.commands.fit_nir import kept_candidates
+    from pestloc.learn.data import load_coco
+    pool = NirSegmenter(NirConfig(acceptance=None, **BEST_CANDIDATES), scale=SCALE)
+    use = NirSegmenter(NirConfig().with_acceptance(mb), scale=SCALE)
+    n_kept = 0
+    for s in load_coco(next(data.glob("coco*.json"))).samples:
+        img = s.load_image()
+        cands = pool.candidates(img)
+        p = mb.probability(base_features([f for _, f in cands], SCALE))
+        keep = kept_candidates(p, mb.threshold, np.zeros(len(cands), int), [f["untrimmed"] for _, f in cands],
+                               use.config.nms_overlap)
+        got = [(i.offset_xy, i.mask.tobytes()) for (i, _), k in zip(cands, keep) if k]
+        assert got == [(i.offset_xy, i.mask.tobytes()) for i in use.segment(img)]
+        n_kept += len(got)
+    assert n_kept >= 2
     assert m.meta["command"].startswith("pestloc") and "fit-nir" in m.meta["command"]
     seg = NirSegmenter(NirConfig(acceptance=m), scale=SCALE)
     sc = make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=100, n_larvae=None, right=False)

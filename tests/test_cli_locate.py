@@ -217,7 +217,17 @@ def test_locate_with_a_fitted_nir_acceptance_model(tmp_path, data, capsys):
     assert [t["mask_rle"] for t in c] == [t["mask_rle"] for t in f] == [t["mask_rle"] for t in g] == [
         t["mask_rle"] for t in h]
     assert main(base + ["--segmenter", "nir-thresholds", "--out", str(tmp_path / "i.json")]) == 0
-    assert isinstance(json.loads((tmp_path / "i.json").read_text())["targets"], list)
+    from pestloc.io import read_calibration, read_image
+    from pestloc.pipeline import Locator
+    from pestloc.rectification import StereoRig
+    from pestloc.results import to_result_dict
+    loc = Locator(StereoRig.from_calibration(read_calibration(d / "calib.json"), warn=False),
+                  segmenter="nir-thresholds")
+    want = to_result_dict(loc.locate(read_image(d / "left.png"), read_image(d / "right.png")))["targets"]
+    got = json.loads((tmp_path / "i.json").read_text())["targets"]
+    assert got and [t["mask_rle"] for t in got] == [t["mask_rle"] for t in want]     # the hand-set rule's
+    assert [t["score"] for t in got] == [t["score"] for t in want]       # scores: the darkness level's, and
+    assert [t["score"] for t in got] != [t["score"] for t in h]          # not the learned probabilities
     assert all(0 <= t["score"] <= 1 for t in c)
     capsys.readouterr()
     assert main(base + ["--nir-acceptance", str(tmp_path / "none.json"), "--out", str(tmp_path / "d.json")]) == 2
@@ -227,3 +237,8 @@ def test_locate_with_a_fitted_nir_acceptance_model(tmp_path, data, capsys):
     assert main(base + ["--segmenter", "nir-thresholds", "--nir-acceptance", str(shipped),
                         "--out", str(tmp_path / "e.json")]) == 2
     _one_line_error(capsys, "--nir-acceptance")
+    bad = shipped_acceptance().to_dict()
+    bad["candidates"] = {"refine_fractions": [0.6, 0.5], "open_fractions": [0.6], "select": "first"}
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    assert main(base + ["--nir-acceptance", str(tmp_path / "bad.json"), "--out", str(tmp_path / "e.json")]) == 2
+    _one_line_error(capsys, "bad.json", "malformed")

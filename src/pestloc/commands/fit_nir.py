@@ -31,6 +31,25 @@ def _counts(accept, labels, larva, n_gt: int, empty) -> dict:
                 f1=2 * tp / max(2 * tp + fp + fn, 1), fp_on_empty_frames=int(np.sum(accept & empty)))
 
 
+def kept_candidates(p, threshold: float, image, instances, nms_overlap: float | None):
+    """Which candidates `nir` keeps given their probabilities `p`: at least `threshold` and, for
+    ``select="best"`` (`nms_overlap` not None), not suppressed by a higher one of the same image.
+
+    ``image`` numbers each candidate's image, ``instances`` are their (untrimmed) masks.
+    """
+    from ..segmentation.nir import non_max_suppression
+    p = np.asarray(p, np.float64)
+    image = np.asarray(image)
+    accept = np.nan_to_num(p) >= threshold
+    if nms_overlap is not None:
+        for g in np.unique(image[accept]):
+            idx = np.flatnonzero((image == g) & accept)
+            kept = idx[non_max_suppression([instances[i] for i in idx], p[idx], nms_overlap)]
+            accept[idx] = False
+            accept[kept] = True
+    return accept
+
+
 def fit_nir(
     data: list[Path] = typer.Argument(..., help="COCO instance files or `pestloc synth` folders (images with no "
                                                 "annotation are empty frames: negatives)."),
@@ -58,7 +77,7 @@ def fit_nir(
     from ..segmentation.acceptance import (FIRST_CANDIDATES, BEST_CANDIDATES, cross_validate, fit_acceptance,
                                            label_candidates)
     from ..segmentation.base import ScaleHint
-    from ..segmentation.nir import NirConfig, NirSegmenter, non_max_suppression
+    from ..segmentation.nir import NirConfig, NirSegmenter
     from .train import coco_path
 
     if not 0 < threshold < 1:
@@ -82,7 +101,7 @@ def fit_nir(
     fx = read_calibration(calib).left.fx if calib is not None else 2500.0
     cands_cfg = dict(BEST_CANDIDATES if select == "best" else FIRST_CANDIDATES)
     seg = NirSegmenter(NirConfig(acceptance=None, **cands_cfg), scale=ScaleHint(fx, tuple(depth_range_mm)))
-    own = NirConfig()                        # the hand-set rule is reported on nir's own candidates
+    own = FIRST_CANDIDATES                   # the hand-set rule is reported on nir's own candidates
     Bs, ys, cas, larva, groups, nirs, untrimmed, image, empty = [], [], [], [], [], [], [], [], []
     n_gt = n_empty = 0
     with progress_bar("candidates", len(ds)) as advance:
@@ -99,8 +118,9 @@ def fit_nir(
             image += [len(Bs)] * len(y)
             empty += [not len(masks)] * len(y)
             n_empty += not len(masks)
-            nirs += [ft.get("refine_fraction", own.refine_fractions[0]) == own.refine_fractions[0]
-                     and ft.get("open_fraction", own.open_fractions[0]) == own.open_fractions[0] for _, ft in cands]
+            nirs += [ft.get("refine_fraction", own["refine_fractions"][0]) == own["refine_fractions"][0]
+                     and ft.get("open_fraction", own["open_fractions"][0]) == own["open_fractions"][0]
+                     for _, ft in cands]
             untrimmed += [ft.get("untrimmed", inst) for inst, ft in cands]
             n_gt += len(masks)
             advance()
@@ -115,15 +135,7 @@ def fit_nir(
               "hand_set_rule": _counts(cascade & nirs, y, larva, n_gt, empty)}
 
     def chosen(p):
-        """What `nir` keeps with these probabilities: above the threshold, and for 'best' not suppressed."""
-        accept = np.nan_to_num(p) >= threshold
-        if select == "best":
-            for g in np.unique(image[accept]):
-                idx = np.flatnonzero((image == g) & accept)
-                kept = idx[non_max_suppression([untrimmed[i] for i in idx], p[idx], seg.config.nms_overlap)]
-                accept[idx] = False
-                accept[kept] = True
-        return accept
+        return kept_candidates(p, threshold, image, untrimmed, seg.config.nms_overlap if select == "best" else None)
     k = min(folds, len(np.unique(groups)))
     if folds and k < 2:
         typer.echo("cross-validation skipped: the data has one source image", err=True)

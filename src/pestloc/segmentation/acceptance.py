@@ -9,7 +9,11 @@ features and their pairwise products, fitted on labelled scenes (a candidate
 is a larva when its mask has IoU >= 0.5 with a true one); `NirSegmenter`
 accepts a candidate that passes the physical shape filters (area, width,
 length, elongation, darkness level) when the model's probability reaches its
-``threshold``. The probability is also the instance's score.
+``threshold``. The probability is also the instance's score. The shipped
+model is `NirSegmenter`'s default since session 20 (``acceptance=None``: the
+hand-set cascade). A model records the candidate settings it was fitted on
+(``candidates``: the refine and open fractions and ``select``), which
+`NirConfig.with_acceptance` applies.
 
 Features (`BASE_FEATURES`), per candidate: log area (mm²) and log width (mm)
 at the middle of the depth range, log elongation, darkness level, median
@@ -38,7 +42,9 @@ import json
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
+from collections.abc import Mapping
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -92,18 +98,23 @@ class AcceptanceModel:
     threshold: float = 0.7
     degree: int = 2
     meta: dict = field(default_factory=dict, compare=False)
-    candidates: dict = field(default_factory=lambda: dict(FIRST_CANDIDATES))
+    candidates: Mapping = field(default_factory=lambda: dict(FIRST_CANDIDATES), hash=False)
 
     def __post_init__(self) -> None:
         c = self.candidates
         try:
+            if set(c) != set(CANDIDATE_KEYS):
+                raise KeyError
             c = {"refine_fractions": tuple(float(v) for v in c["refine_fractions"]),
                  "open_fractions": tuple(float(v) for v in c["open_fractions"]), "select": str(c["select"])}
         except (KeyError, TypeError, ValueError):
-            raise ValueError(f"`candidates` must give {', '.join(CANDIDATE_KEYS)}, got {c!r}") from None
-        if c["select"] not in ("first", "best") or not c["refine_fractions"] or not c["open_fractions"]:
-            raise ValueError(f"`candidates` must give fractions and a select of 'first' or 'best', got {c!r}")
-        object.__setattr__(self, "candidates", c)
+            raise ValueError(f"`candidates` must give exactly {', '.join(CANDIDATE_KEYS)}, got {c!r}") from None
+        rf, of = c["refine_fractions"], c["open_fractions"]
+        if (c["select"] not in ("first", "best") or not rf or not of
+                or not all(0 < a < b < 1 for a, b in zip(rf, rf[1:] + (0.999,))) or not all(0 <= a < 2 for a in of)):
+            raise ValueError("`candidates` must give increasing refine fractions in (0, 1), open fractions in "
+                             f"[0, 2) and a select of 'first' or 'best', got {c!r}")
+        object.__setattr__(self, "candidates", MappingProxyType(c))     # read-only: models are shared
         nb = len(BASE_FEATURES)
         n = nb if self.degree == 1 else nb + nb * (nb + 1) // 2
         if self.degree not in (1, 2):
@@ -154,7 +165,7 @@ class AcceptanceModel:
             return cls(tuple(map(float, d["base_mean"])), tuple(map(float, d["base_std"])),
                        tuple(map(float, d["mean"])), tuple(map(float, d["std"])), tuple(map(float, d["coef"])),
                        float(d["intercept"]), float(d["threshold"]), int(d["degree"]), dict(d.get("meta") or {}),
-                       d.get("candidates") or dict(FIRST_CANDIDATES))
+                       d["candidates"] if "candidates" in d else dict(FIRST_CANDIDATES))
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"{name}: malformed model ({type(e).__name__}: {e})") from None
 

@@ -46,9 +46,13 @@ regions against the local leaf brightness, in two passes:
      body cue (neither a rim darker than the centre, ``cue_min_shading``,
      nor clear banded texture, ``cue_min_texture``).
 
-   Opt-in, a learned model decides instead of these appearance filters
-   (``acceptance``, `pestloc.segmentation.acceptance`; ``--segmenter
-   nir-learned``).
+   By default (since session 20) a learned model decides instead of these
+   appearance filters (``acceptance``, `pestloc.segmentation.acceptance`,
+   the shipped model); ``acceptance=None`` (``--segmenter nir-thresholds``)
+   applies the hand-set filters. With ``select="best"`` (opt-in, for a model
+   fitted so) every combination of ``refine_fractions`` and
+   ``open_fractions`` is refined and the accepted pieces are chosen by the
+   model's probability with non-maximum suppression.
 
 The pipeline additionally drops candidates that stereo puts behind the
 leaf around them (leaf holes); this module only sees the left image.
@@ -175,6 +179,12 @@ class NirConfig:
             raise TypeError(f"`crossing` must be a CrossingConfig or None, got {type(self.crossing).__name__}")
         if self.acceptance is not None and not isinstance(self.acceptance, AcceptanceModel):
             raise TypeError(f"`acceptance` must be an AcceptanceModel or None, got {type(self.acceptance).__name__}")
+        if self.acceptance is not None:
+            mine = {k: getattr(self, k) for k in self.acceptance.candidates}
+            if mine != dict(self.acceptance.candidates):
+                raise ValueError(f"the acceptance model was fitted on the candidates of {dict(self.acceptance.candidates)}, "
+                                 f"this config makes {mine}: use `NirConfig.with_acceptance(model)` "
+                                 "(or `acceptance=None` for the hand-set thresholds)")
         if self.shadow_trim is not None and not isinstance(self.shadow_trim, ShadowTrimConfig):
             raise TypeError(f"`shadow_trim` must be a ShadowTrimConfig or None, got {type(self.shadow_trim).__name__}")
         if not (self.split_step > 1 and self.split_steps >= 0 and 0 < self.touch_width_ratio <= 1):
@@ -227,6 +237,9 @@ class NirSegmenter:
         The candidates are those that `segment` decides on (the same seeds
         and pieces); each mask is cast-shadow trimmed as an accepted one
         would be, and ``features["ok"]`` tells whether `segment` accepts it.
+        With ``select="best"``, ``features["untrimmed"]`` is the untrimmed
+        `Instance`, which the non-maximum suppression compares, and
+        ``"refine_fraction"`` / ``"open_fraction"`` say which cut made it.
         This is the training data of `pestloc.segmentation.acceptance`.
         """
         out = self._segment(image, collect=True)
@@ -407,10 +420,13 @@ class NirSegmenter:
                 break
             on_seed = np.bincount(lab2[seed], minlength=n2)
             on_seed[0] = 0
-            if best:                                  # every fraction: the component(s) most on the seed
-                if on_seed.max() > 0:
-                    first += self._refine_at(lab2, np.flatnonzero(on_seed == on_seed.max()), d, s, bgu,
-                                             level, (X0, Y0), amin, collect, frac)
+            if on_seed.max() == 0:                    # nothing this dark touches the seed (nor at higher ones)
+                break
+            if best:           # every fraction: the component(s) most on the seed, as a config of that
+                # fraction alone would choose (the "first" rule's later fractions take every component
+                # half on the seed instead; "best" was fitted and measured with this one)
+                first += self._refine_at(lab2, np.flatnonzero(on_seed == on_seed.max()), d, s, bgu,
+                                         level, (X0, Y0), amin, collect, frac)
                 continue
             if frac == cfg.refine_fractions[0]:
                 chosen = np.flatnonzero(on_seed == on_seed.max())
@@ -894,8 +910,8 @@ def learned_nir(config: NirConfig | None = None, *, scale: ScaleHint | None = No
 
 def threshold_nir(config: NirConfig | None = None, *, scale: ScaleHint | None = None,
                   keep_all: bool = False) -> NirSegmenter:
-    """`NirSegmenter` with the hand-set appearance thresholds (``--segmenter nir-thresholds``; the default until
-    session 19): `config` with ``acceptance=None``."""
+    """`NirSegmenter` with the hand-set appearance thresholds (``--segmenter nir-thresholds``; the default before
+    session 20): `config` with ``acceptance=None``."""
     return NirSegmenter(replace(config or NirConfig(), acceptance=None), scale=scale, keep_all=keep_all)
 
 
