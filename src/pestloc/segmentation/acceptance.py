@@ -58,9 +58,10 @@ BASE_FEATURES = ("log_area_mm2", "log_width_mm", "log_elongation", "level", "med
 _FORMAT = "pestloc.nir_acceptance/1"
 # the candidate settings of `NirConfig` a model is fitted on and applied with (`NirConfig.with_acceptance`)
 CANDIDATE_KEYS = ("refine_fractions", "open_fractions", "select")
-FIRST_CANDIDATES = {"refine_fractions": (0.5,), "open_fractions": (0.6,), "select": "first"}  # files without
-                                          # "candidates" (session 19's) were fitted on NirConfig's defaults
-BEST_CANDIDATES = {"refine_fractions": (0.4, 0.5), "open_fractions": (0.0, 0.6), "select": "best"}
+FIRST_CANDIDATES = MappingProxyType({"refine_fractions": (0.5,), "open_fractions": (0.6,), "select": "first"})
+                                          # files without "candidates" (session 19's) were fitted on these,
+                                          # NirConfig's defaults
+BEST_CANDIDATES = MappingProxyType({"refine_fractions": (0.4, 0.5), "open_fractions": (0.0, 0.6), "select": "best"})
 _TEXTURE_FLOOR = 1e-3
 
 
