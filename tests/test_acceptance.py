@@ -293,7 +293,7 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     assert rep["images"] == 6 and rep["empty_frames"] == n_without >= 2
     assert 0 <= rep["hand_set_rule"]["fp_on_empty_frames"] <= rep["hand_set_rule"]["fp"]
     best = tmp_path / "best.json"
-    assert main(["fit-nir", str(data), "--out", str(best), "--folds", "2", "--select", "best"]) == 0
+    assert main(["fit-nir", str(data), str(empty), "--out", str(best), "--folds", "2", "--select", "best"]) == 0
     mb = AcceptanceModel.load(best)
     assert mb.candidates == BEST_CANDIDATES
     # the hand-set rule is reported on nir's own candidates either way; 'best' has more candidates
