@@ -411,7 +411,7 @@ class NirSegmenter:
         level = float(_percentile(d[seed], 75))
         f, z1 = cfg.scale.focal_px, cfg.scale.depth_range_mm[1]
         amin = cfg.area_mm2[0] * (f / z1) ** 2        # as in `_shape_checks`
-        first: list = []
+        first: list = []                              # "first": the first fraction's pieces; "best": all
         best = cfg.select == "best"
         for frac in cfg.refine_fractions:
             t = max(frac * level, 0.5 * thr * cfg.hysteresis_ratio, t_min)
@@ -531,11 +531,12 @@ class NirSegmenter:
         cfg = self.config
         parts, pre = self._split(mask, open_fraction, memo)
         if cfg.crossing is not None:
-            if memo is None or "bodies" not in memo:
+            if memo is not None and "bodies" in memo:
+                bodies = memo["bodies"]
+            else:
                 bodies = split_crossing(mask, cfg.crossing)
                 if memo is not None:
                     memo["bodies"] = bodies
-            bodies = bodies if memo is None else memo["bodies"]
             if bodies is not None:
                 split = [q for b in bodies for q in self._split(b, open_fraction)[0]]
                 if all(self._shape_ok(_shape(q.view(np.uint8), level)) for q in split):
