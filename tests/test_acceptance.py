@@ -10,9 +10,9 @@ import pytest
 
 from pestloc.cli import main
 from pestloc.errors import InputError
-from pestloc.segmentation.acceptance import (BASE_FEATURES, FIRST_CANDIDATES, BEST_CANDIDATES, AcceptanceModel,
-                                             base_features, candidate_rows, cross_validate, fit_acceptance,
-                                             shipped_acceptance)
+from pestloc.segmentation.acceptance import (ALL_FEATURES, BAND_FEATURES, BASE_FEATURES, FIRST_CANDIDATES,
+                                             BEST_CANDIDATES, AcceptanceModel, base_features, candidate_rows,
+                                             cross_validate, fit_acceptance, shipped_acceptance)
 from pestloc.segmentation.base import ScaleHint
 from pestloc.segmentation.nir import NirConfig, NirSegmenter, non_max_suppression, threshold_nir
 from pestloc.types import Instance
@@ -290,6 +290,7 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     rep = m.meta["report"]
     assert rep["larvae"] >= 4 and rep["hand_set_rule"]["tp"] >= 1 and m.meta["folds"] == 2
     assert m.candidates == FIRST_CANDIDATES and rep["larvae"] >= rep["larvae_with_a_candidate"] >= 1
+    assert m.features == BASE_FEATURES and not m.uses_bands     # the default: the shipped model's features
     assert rep["images"] == 6 and rep["empty_frames"] == n_without >= 2
     assert 0 <= rep["hand_set_rule"]["fp_on_empty_frames"] <= rep["hand_set_rule"]["fp"]
     best = tmp_path / "best.json"
@@ -309,7 +310,7 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     for s in load_coco(next(data.glob("coco*.json"))).samples:
         img = s.load_image()
         cands = pool.candidates(img)
-        p = mb.probability(base_features([f for _, f in cands], SCALE))
+        p = mb.probability(base_features([f for _, f in cands], SCALE, mb.features))
         keep = kept_candidates(p, mb.threshold, np.zeros(len(cands), int), [f["untrimmed"] for _, f in cands],
                                use.config.nms_overlap)
         got = [(i.offset_xy, i.mask.tobytes()) for (i, _), k in zip(cands, keep) if k]
@@ -322,7 +323,8 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     assert all(0 <= i.score <= 1 for i in seg.segment(sc.left))
     capsys.readouterr()
     for args, needle in ((["--threshold", "1.5"], "--threshold"), (["--folds", "1"], "--folds"),
-                         (["--folds", "-2"], "--folds"), (["--select", "all"], "--select")):
+                         (["--folds", "-2"], "--folds"), (["--select", "all"], "--select"),
+                         (["--features", "all"], "--features")):
         assert main(["fit-nir", str(data), "--out", str(out), *args]) == 2
         _one_line_error(capsys, needle)
     assert main(["fit-nir", str(tmp_path / "nothing"), "--out", str(out)]) == 2
@@ -349,3 +351,60 @@ def _one_line_error(capsys, needle):
     err = capsys.readouterr().err.strip().splitlines()
     assert err and err[-1].startswith("error:") and needle in err[-1], err
     assert not any("Traceback" in line for line in err)
+
+
+def test_models_with_band_features(tmp_path, scene):
+    """A model lists its features; band features are computed by `nir` only for a model that uses them."""
+    rng = np.random.default_rng(3)
+    B = rng.normal(size=(200, len(ALL_FEATURES)))
+    y = B[:, 10] + 0.3 * B[:, 3] > 0                  # the band periodicity decides
+    m = fit_acceptance(B, y, features=ALL_FEATURES, threshold=0.5)
+    assert m.features == ALL_FEATURES and m.uses_bands and not fit_acceptance(B[:, :10], y).uses_bands
+    assert np.mean((m.probability(B) >= 0.5) == y) >= 0.95
+    m.save(tmp_path / "m.json")
+    back = AcceptanceModel.load(tmp_path / "m.json")
+    assert back == m and back.features == ALL_FEATURES
+    np.testing.assert_array_equal(back.probability(B), m.probability(B))
+    d = m.to_dict()
+    for bad in (BAND_FEATURES + BASE_FEATURES, ("band_periodicity", "band_periodicity"), "log_area_mm2", [1, 2]):
+        (tmp_path / "bad.json").write_text(json.dumps({**d, "features": list(bad) if not isinstance(bad, str)
+                                                       else bad}))
+        with pytest.raises(InputError, match="features"):
+            AcceptanceModel.load(tmp_path / "bad.json")
+    with pytest.raises(ValueError, match="features"):
+        fit_acceptance(B, y, features=("band_periodicity", "level"))      # not in ALL_FEATURES' order
+    # nir: the shipped model's features decide whether the bands are measured (they cost ~1 ms a candidate)
+    base = NirSegmenter(NirConfig(acceptance=fit_acceptance(B[:, :10], y)), scale=SCALE)
+    banded = NirSegmenter(NirConfig(acceptance=m), scale=SCALE)
+    assert not base._bands and banded._bands
+    banded.segment(scene.left)
+    assert banded.last_features and all("band_periodicity" in f for f in banded.last_features
+                                        if not f.get("shape_only"))
+    base.segment(scene.left)
+    assert not any("band_periodicity" in f for f in base.last_features)
+    cands = base.candidates(scene.left)                 # collect mode (fit-nir): always measured
+    rows = base_features([f for _, f in cands], SCALE, ALL_FEATURES)
+    assert rows.shape == (len(cands), 12) and np.all(np.isfinite(rows))
+    np.testing.assert_array_equal(rows[:, :10], base_features([f for _, f in cands], SCALE))
+    # the larvae of this scene are banded; what else passes the shape filters mostly is not
+    ids = [lv["id"] for lv in scene.gt["larvae"]]
+    masks = np.stack([scene.left_instances == i for i in ids])
+    Bl, yl, *_ = candidate_rows(NirSegmenter(NirConfig(acceptance=None), scale=SCALE), scene.left, masks,
+                                features=ALL_FEATURES)
+    assert yl.sum() >= 2 and Bl[yl, 10].min() > 0.5 and Bl[yl, 10].min() > np.median(Bl[~yl, 10])
+
+
+def test_fit_nir_band_features(tmp_path, capsys):
+    data = tmp_path / "synth"
+    assert main(["synth", "--out", str(data), "--scenes", "3", "--seed", "100", "--roi", *map(str, ROI),
+                 "--left-only", "--no-progress"]) == 0
+    out = tmp_path / "bands.json"
+    assert main(["fit-nir", str(data), "--out", str(out), "--folds", "0", "--features", "bands"]) == 0
+    m = AcceptanceModel.load(out)
+    assert m.features == ALL_FEATURES and m.uses_bands
+    seg = NirSegmenter(NirConfig().with_acceptance(m), scale=SCALE)
+    sc = make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=101, n_larvae=None, right=False)
+    out_insts = seg.segment(sc.left)
+    assert all(0 <= i.score <= 1 for i in out_insts)
+    scored = [f for f in seg.last_features if "acceptance" in f]
+    assert scored and all("band_periodicity" in f and f["acceptance"] == m.score(f, SCALE) for f in scored)

@@ -67,8 +67,8 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from .skeleton import THIN_METHODS, _as_mask, thin
 
-__all__ = ["RULES", "StrikeConfig", "StrikePoint2D", "chain_length", "end_cut_spans", "end_width_ratios",
-           "freeman_chain_code", "midpoint_along", "strike_point"]
+__all__ = ["RULES", "StrikeConfig", "StrikePoint2D", "body_path", "chain_length", "end_cut_spans",
+           "end_width_ratios", "freeman_chain_code", "midpoint_along", "strike_point"]
 
 RULES = ("skeleton_midpoint", "min_enclosing_circle", "centroid")
 _ARCLENGTHS = ("smoothed", "freeman")
@@ -673,6 +673,51 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
                          body_length_px=total, path_xy=path - _PAD, arclength_px=cum,
                          flags=tuple(flags), skeleton=skel, chain_code=codes,
                          skeleton_length_px=skel_len, rule=rule)
+
+
+def body_path(mask_crop: NDArray[np.bool_], *, smoothing_sigma_px: float = 2.0,
+              thinning: str = "improved") -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The ordered centre line of a body mask, without the rest of `strike_point`.
+
+    The mask is thinned (:func:`pestloc.skeleton.thin`) and its longest
+    end-to-end skeleton path is taken, as `strike_point` takes it for an
+    uncurled body (no hole filling, no end extension), then smoothed with
+    a Gaussian of `smoothing_sigma_px` samples (at most half the body width).
+
+    Parameters
+    ----------
+    mask_crop : (H, W) ndarray of bool
+        The body's mask; it may touch the crop's edges.
+
+    Returns
+    -------
+    path_xy : (N, 2) ndarray of float
+        ``(x, y)`` in the crop's pixel coordinates, from one end to the other;
+        ``(0, 2)`` when the mask is empty.
+    arclength_px : (N,) ndarray of float
+        Cumulative arc length along ``path_xy``.
+
+    Examples
+    --------
+    >>> mask = np.zeros((12, 40), dtype=bool); mask[3:9, 4:34] = True
+    >>> path, cum = body_path(mask)
+    >>> bool(np.all(abs(path[:, 1] - 5.5) <= 0.5)), bool(12 < cum[-1] < 30)    # along the bar, short of its ends
+    (True, True)
+    """
+    mask = _as_mask(mask_crop, "mask_crop")
+    if not mask.any():
+        return np.zeros((0, 2)), np.zeros(0)
+    pm = np.zeros((mask.shape[0] + 2 * _PAD, mask.shape[1] + 2 * _PAD), dtype=bool)
+    pm[_PAD:-_PAD, _PAD:-_PAD] = mask
+    edt = cv2.distanceTransform(pm.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    skel = thin(pm, thinning)
+    if not skel.any():
+        return np.zeros((0, 2)), np.zeros(0)
+    pix, _ = _body_path(skel, edt, False)
+    sigma = min(smoothing_sigma_px, max(0.5, float(edt.max()) - 0.5))
+    path = ndimage.gaussian_filter1d(pix, sigma, axis=0, mode="nearest") if len(pix) >= 3 and sigma > 0 else pix
+    seg = np.hypot(*np.diff(path, axis=0).T) if len(path) > 1 else np.zeros(0)
+    return path - _PAD, np.concatenate([[0.0], np.cumsum(seg)])
 
 
 def end_width_ratios(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.float64], width_px: float, *,

@@ -70,12 +70,16 @@ def fit_nir(
                                                          "best: candidates of several refine and open fractions, "
                                                          "the accepted ones chosen by probability (non-maximum "
                                                          "suppression; docs/segmentation.md)."),
+    features: str = typer.Option("base", "--features", help="base: the ten base features (the shipped "
+                                                            "model's); bands: also the banding along the body "
+                                                            "(periodicity, amplitude; about 1 ms more per "
+                                                            "candidate; docs/segmentation.md)."),
 ) -> None:
     """Fit which `nir` candidates are larvae (a logistic regression) and report it against the hand-set rule."""
     from ..io import read_calibration
     from ..learn.data import load_coco, merge_datasets
-    from ..segmentation.acceptance import (FIRST_CANDIDATES, BEST_CANDIDATES, cross_validate, fit_acceptance,
-                                           label_candidates)
+    from ..segmentation.acceptance import (ALL_FEATURES, BASE_FEATURES, FIRST_CANDIDATES, BEST_CANDIDATES,
+                                           cross_validate, fit_acceptance, label_candidates)
     from ..segmentation.base import ScaleHint
     from ..segmentation.nir import NirConfig, NirSegmenter
     from .train import coco_path
@@ -92,6 +96,9 @@ def fit_nir(
         raise InputError(f"--folds must be 0 (no cross-validation) or at least 2, got {folds}")
     if select not in ("best", "first"):
         raise InputError(f"--select must be best or first, got {select!r}")
+    if features not in ("bands", "base"):
+        raise InputError(f"--features must be bands or base, got {features!r}")
+    names = ALL_FEATURES if features == "bands" else BASE_FEATURES
     if out.is_dir() or not out.parent.is_dir():
         raise InputError(f"cannot write {out}: " + ("it is a folder" if out.is_dir() else "no such folder"))
     sets = [load_coco(coco_path(d)) for d in data]
@@ -109,7 +116,7 @@ def fit_nir(
             masks = s.masks()
             masks = masks[masks.any(axis=(1, 2))]
             cands = seg.candidates(s.load_image())
-            B, y, _, c, k = label_candidates(seg, cands, masks)
+            B, y, _, c, k = label_candidates(seg, cands, masks, features=names)
             Bs.append(B)
             ys.append(y)
             cas.append(c)
@@ -128,7 +135,7 @@ def fit_nir(
     larva, nirs, image, empty = np.concatenate(larva), np.asarray(nirs, bool), np.asarray(image), np.asarray(empty, bool)
     if y.all() or not y.any():
         raise InputError(f"{len(y)} candidates, {int(y.sum())} of them larvae: need both to fit")
-    kw = dict(degree=degree, lam=lam, threshold=threshold)
+    kw = dict(degree=degree, lam=lam, threshold=threshold, features=names)
     report = {"images": len(ds), "empty_frames": n_empty, "larvae": n_gt, "candidates": int(len(y)),
               "larva_candidates": int(y.sum()),
               "larvae_with_a_candidate": int(len(np.unique(larva[y]))),

@@ -19,7 +19,11 @@ Features (`BASE_FEATURES`), per candidate: log area (mm²) and log width (mm)
 at the middle of the depth range, log elongation, darkness level, median
 darkness, darkness spread, log texture, edge sharpness, width variation and
 shading. Lengths are converted to millimetres with the focal length, so a
-model fitted for one camera carries over to another focal length.
+model fitted for one camera carries over to another focal length. A model
+may also use the banding along the body (`BAND_FEATURES`, session 21:
+`pestloc.segmentation.bands`): the periodicity of the darkness along the
+centre line and the log of its amplitude over the candidate's contrast.
+A model lists the features it uses (``features``, `ALL_FEATURES` order).
 
 `fit_acceptance` fits one (SciPy's L-BFGS-B on the exact loss and gradient);
 `candidate_rows` labels a segmenter's candidates against true masks, and
@@ -55,6 +59,8 @@ from .base import ScaleHint
 
 BASE_FEATURES = ("log_area_mm2", "log_width_mm", "log_elongation", "level", "median_darkness",
                  "darkness_std", "log_texture", "edge_sharpness", "width_cv", "shading")
+BAND_FEATURES = ("band_periodicity", "log_band_amplitude")   # NirSegmenter computes them when a model uses them
+ALL_FEATURES = BASE_FEATURES + BAND_FEATURES
 _FORMAT = "pestloc.nir_acceptance/1"
 # the candidate settings of `NirConfig` a model is fitted on and applied with (`NirConfig.with_acceptance`)
 CANDIDATE_KEYS = ("refine_fractions", "open_fractions", "select")
@@ -65,14 +71,28 @@ BEST_CANDIDATES = MappingProxyType({"refine_fractions": (0.4, 0.5), "open_fracti
 _TEXTURE_FLOOR = 1e-3
 
 
-def base_features(features: list[dict], scale: ScaleHint) -> NDArray[np.float64]:
-    """``(N, 10)`` `BASE_FEATURES` of `NirSegmenter` feature dicts (with appearance features)."""
-    mm_per_px = 0.5 * (scale.depth_range_mm[0] + scale.depth_range_mm[1]) / scale.focal_px
-    rows = [[np.log(max(f["area_px"], 1.0) * mm_per_px ** 2), np.log(max(f["width_px"], 1e-3) * mm_per_px),
-             np.log(max(f["elongation"], 1e-3)), f["level"], f["median_darkness"], f["darkness_std"],
-             np.log(max(f["texture"], 0.0) + _TEXTURE_FLOOR), f["edge_sharpness"], f["width_cv"], f["shading"]]
-            for f in features]
-    return np.asarray(rows, np.float64).reshape(-1, len(BASE_FEATURES))
+def base_features(features: list[dict], scale: ScaleHint,
+                  names: tuple[str, ...] = BASE_FEATURES) -> NDArray[np.float64]:
+    """``(N, len(names))`` features `names` (of `ALL_FEATURES`) of `NirSegmenter` feature dicts.
+
+    The dicts need their appearance features, and ``band_periodicity`` and
+    ``band_amplitude`` for `BAND_FEATURES`.
+    """
+    mm = 0.5 * (scale.depth_range_mm[0] + scale.depth_range_mm[1]) / scale.focal_px   # mm per px
+    get = {"log_area_mm2": lambda f: np.log(max(f["area_px"], 1.0) * mm ** 2),
+           "log_width_mm": lambda f: np.log(max(f["width_px"], 1e-3) * mm),
+           "log_elongation": lambda f: np.log(max(f["elongation"], 1e-3)),
+           "log_texture": lambda f: np.log(max(f["texture"], 0.0) + _TEXTURE_FLOOR),
+           "log_band_amplitude": lambda f: np.log(max(f["band_amplitude"], 0.0) + _TEXTURE_FLOOR)}
+    cols = [get.get(k, lambda f, k=k: f[k]) for k in names]
+    return np.asarray([[c(f) for c in cols] for f in features], np.float64).reshape(-1, len(names))
+
+
+def _check_features(names) -> tuple[str, ...]:
+    names = tuple(names)
+    if not names or len(set(names)) != len(names) or [k for k in ALL_FEATURES if k in names] != list(names):
+        raise ValueError(f"`features` must be distinct names of {ALL_FEATURES}, in that order, got {names!r}")
+    return names
 
 
 def _expand(Bs: NDArray[np.float64], degree: int) -> NDArray[np.float64]:
@@ -100,8 +120,10 @@ class AcceptanceModel:
     degree: int = 2
     meta: dict = field(default_factory=dict, compare=False)
     candidates: Mapping = field(default_factory=lambda: dict(FIRST_CANDIDATES), hash=False)
+    features: tuple[str, ...] = BASE_FEATURES
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "features", _check_features(self.features))
         c = self.candidates
         try:
             if set(c) != set(CANDIDATE_KEYS):
@@ -116,7 +138,7 @@ class AcceptanceModel:
             raise ValueError("`candidates` must give increasing refine fractions in (0, 1), open fractions in "
                              f"[0, 2) and a select of 'first' or 'best', got {c!r}")
         object.__setattr__(self, "candidates", MappingProxyType(c))     # read-only: models are shared
-        nb = len(BASE_FEATURES)
+        nb = len(self.features)
         n = nb if self.degree == 1 else nb + nb * (nb + 1) // 2
         if self.degree not in (1, 2):
             raise ValueError(f"`degree` must be 1 or 2, got {self.degree}")
@@ -133,21 +155,26 @@ class AcceptanceModel:
         object.__setattr__(self, "_arrays", tuple(np.asarray(v, np.float64) for v in (
             self.base_mean, self.base_std, self.mean, self.std, self.coef)))
 
+    @property
+    def uses_bands(self) -> bool:
+        """Whether the model needs the band features (`NirSegmenter` computes them only then)."""
+        return any(k in BAND_FEATURES for k in self.features)
+
     def probability(self, B: NDArray) -> NDArray[np.float64]:
-        """Larva probability of each row of base features ``(N, 10)``."""
+        """Larva probability of each row of features ``(N, len(features))``."""
         bm, bs, qm, qs, w = self._arrays
-        B = np.asarray(B, np.float64).reshape(-1, len(BASE_FEATURES))
+        B = np.asarray(B, np.float64).reshape(-1, len(self.features))
         Q = _expand((B - bm) / bs, self.degree)
         t = ((Q - qm) / qs) @ w + self.intercept
         return 0.5 * (1.0 + np.tanh(0.5 * t))          # the sigmoid, without overflow
 
     def score(self, feature: dict, scale: ScaleHint) -> float:
         """Larva probability of one candidate's feature dict."""
-        return float(self.probability(base_features([feature], scale))[0])
+        return float(self.probability(base_features([feature], scale, self.features))[0])
 
     # ---------------------------------------------------------------- I/O
     def to_dict(self) -> dict[str, Any]:
-        return {"format": _FORMAT, "features": list(BASE_FEATURES), "degree": self.degree,
+        return {"format": _FORMAT, "features": list(self.features), "degree": self.degree,
                 "threshold": self.threshold, "base_mean": list(self.base_mean), "base_std": list(self.base_std),
                 "mean": list(self.mean), "std": list(self.std), "coef": list(self.coef),
                 "intercept": self.intercept,
@@ -158,15 +185,21 @@ class AcceptanceModel:
     def from_dict(cls, d: Any, *, name: str = "acceptance model") -> AcceptanceModel:
         if not isinstance(d, dict) or d.get("format") != _FORMAT:
             raise InputError(f"{name}: not a pestloc nir acceptance model (format {_FORMAT!r})")
-        if d.get("features") != list(BASE_FEATURES):
-            raise InputError(f"{name}: features {d.get('features')} differ from this version's {list(BASE_FEATURES)}")
+        feats = d.get("features")
+        if not isinstance(feats, list) or not all(isinstance(k, str) for k in feats):
+            raise InputError(f"{name}: malformed model (features {feats!r})")
+        try:
+            feats = _check_features(feats)
+        except ValueError:
+            raise InputError(f"{name}: features {feats} are not names of this version's {list(ALL_FEATURES)} "
+                             "in that order") from None
         if d.get("degree") not in (1, 2):
             raise InputError(f"{name}: malformed model (degree {d.get('degree')!r}, expected 1 or 2)")
         try:
             return cls(tuple(map(float, d["base_mean"])), tuple(map(float, d["base_std"])),
                        tuple(map(float, d["mean"])), tuple(map(float, d["std"])), tuple(map(float, d["coef"])),
                        float(d["intercept"]), float(d["threshold"]), int(d["degree"]), dict(d.get("meta") or {}),
-                       d["candidates"] if "candidates" in d else dict(FIRST_CANDIDATES))
+                       d["candidates"] if "candidates" in d else dict(FIRST_CANDIDATES), feats)
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"{name}: malformed model ({type(e).__name__}: {e})") from None
 
@@ -195,8 +228,8 @@ def shipped_acceptance() -> AcceptanceModel:
 
 def fit_acceptance(B: NDArray, labels: NDArray, *, degree: int = 2, lam: float = 3e-4,
                    threshold: float = 0.7, meta: dict | None = None,
-                   candidates: dict | None = None) -> AcceptanceModel:
-    """Fit an `AcceptanceModel` to base features ``(N, 10)`` and bool labels (larva or not).
+                   candidates: dict | None = None, features: tuple[str, ...] = BASE_FEATURES) -> AcceptanceModel:
+    """Fit an `AcceptanceModel` to features ``(N, len(features))`` and bool labels (larva or not).
 
     Minimises the mean logistic loss plus ``lam`` times the squared norm of
     the coefficients (the intercept is not penalised), on standardised
@@ -205,7 +238,8 @@ def fit_acceptance(B: NDArray, labels: NDArray, *, degree: int = 2, lam: float =
     candidate settings the rows came from (default `FIRST_CANDIDATES`).
     """
     from scipy.optimize import minimize
-    B = np.asarray(B, np.float64).reshape(-1, len(BASE_FEATURES))
+    features = _check_features(features)
+    B = np.asarray(B, np.float64).reshape(-1, len(features))
     y = np.asarray(labels, bool).ravel().astype(np.float64)
     if len(y) != len(B):
         raise ValueError(f"{len(B)} feature rows but {len(y)} labels")
@@ -234,23 +268,25 @@ def fit_acceptance(B: NDArray, labels: NDArray, *, degree: int = 2, lam: float =
     w = res.x
     info = {**(meta or {}), "converged": bool(res.success), "iterations": int(res.nit)}
     return AcceptanceModel(tuple(bm), tuple(bs), tuple(qm), tuple(qs), tuple(w[:-1]), float(w[-1]),
-                           threshold, degree, info, dict(candidates or FIRST_CANDIDATES))
+                           threshold, degree, info, dict(candidates or FIRST_CANDIDATES), features)
 
 
-def candidate_rows(segmenter, image: NDArray[np.uint8], masks: NDArray[np.bool_], *, min_iou: float = 0.5):
+def candidate_rows(segmenter, image: NDArray[np.uint8], masks: NDArray[np.bool_], *, min_iou: float = 0.5,
+                   features: tuple[str, ...] = BASE_FEATURES):
     """Label a `NirSegmenter`'s candidates of one image against its true masks.
 
-    Returns ``(B, labels, best_iou, cascade, match)``: base features
-    ``(N, 10)`` of every candidate that passes the shape filters, whether it
+    Returns ``(B, labels, best_iou, cascade, match)``: `features`
+    ``(N, len(features))`` of every candidate that passes the shape filters, whether it
     matches a true mask (IoU >= `min_iou`, its mask cast-shadow trimmed as
     an accepted one would be), its best IoU, whether the hand-set rule
     accepts it, and the index of the best true mask (-1: none overlaps).
     ``masks`` is ``(n, H, W)`` bool (n may be 0: an empty frame).
     """
-    return label_candidates(segmenter, segmenter.candidates(image), masks, min_iou=min_iou)
+    return label_candidates(segmenter, segmenter.candidates(image), masks, min_iou=min_iou, features=features)
 
 
-def label_candidates(segmenter, cands: list, masks: NDArray[np.bool_], *, min_iou: float = 0.5):
+def label_candidates(segmenter, cands: list, masks: NDArray[np.bool_], *, min_iou: float = 0.5,
+                     features: tuple[str, ...] = BASE_FEATURES):
     """`candidate_rows` for candidates already made (``segmenter.candidates(image)``)."""
     masks = np.asarray(masks, bool)
     if masks.ndim != 3:
@@ -270,7 +306,7 @@ def label_candidates(segmenter, cands: list, masks: NDArray[np.bool_], *, min_io
         ious.append(best)
         match.append(k)
     feats = [f for _, f in cands]
-    B = base_features(feats, segmenter.config.scale)
+    B = base_features(feats, segmenter.config.scale, features)
     ious = np.asarray(ious, np.float64)
     cascade = np.array([segmenter.cascade_accepts(f) for f in feats], bool)
     return B, ious >= min_iou, ious, cascade, np.asarray(match, np.int64)

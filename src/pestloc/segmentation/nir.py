@@ -73,6 +73,7 @@ from numpy.typing import NDArray
 
 from ..types import Instance
 from .acceptance import AcceptanceModel
+from .bands import band_features
 from .base import ScaleHint, instances_from_labels, to_grey
 from .crossing import CrossingConfig, split_crossing
 from .shadow import ShadowTrimConfig, trim_cast_shadow
@@ -229,6 +230,7 @@ class NirSegmenter:
         k = int(round(cfg.background_kernel_mm * cfg.scale.focal_px / cfg.scale.depth_range_mm[0]
                       * cfg.detect_scale)) | 1
         self._bg_kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+        self._bands = cfg.acceptance is not None and cfg.acceptance.uses_bands   # band features needed
 
     # ------------------------------------------------------------ public
     def candidates(self, image: NDArray[np.uint8]) -> list[tuple[Instance, dict]]:
@@ -546,7 +548,8 @@ class NirSegmenter:
         out = []
         for part in parts:
             feat = _features(part, d, s, bgu, level, None if self.keep_all else self._shape_ok,
-                             pre if part is mask else None)     # the unsplit mask: reuse its distances
+                             pre if part is mask else None,     # the unsplit mask: reuse its distances
+                             bands=self._bands or collect)
             feat["ok"] = self._accept(feat)
             score = feat.get("acceptance")          # the learned probability, else the darkness level's
             if score is None:
@@ -853,13 +856,16 @@ def _shape(m8: NDArray[np.uint8], level: float, dist: NDArray[np.float32] | None
 
 
 def _features(mask: NDArray[np.bool_], d: NDArray, s: NDArray, bgu: NDArray, level: float,
-              shape_ok=None, pre=None) -> dict:
+              shape_ok=None, pre=None, *, bands: bool = False) -> dict:
     """Shape and appearance features of one full-resolution candidate mask (pixels).
 
     ``shape_ok(features) -> bool``, when given, is called on the shape
     features first; appearance features are skipped (``shape_only``) if it
     fails. ``pre``, when given, is the mask's ``(inner distance, ridge,
-    median ridge distance or None)`` (`NirSegmenter._split`).
+    median ridge distance or None)`` (`NirSegmenter._split`). With `bands`,
+    also the banding along the body (`pestloc.segmentation.bands`):
+    ``band_periodicity`` and ``band_amplitude``, the latter over the
+    candidate's contrast (background times level).
     The arrays may be any window holding the mask at least `_HP_RADIUS` + 1
     pixels from its edges (or touching only the edges of the whole image).
     """
@@ -887,8 +893,12 @@ def _features(mask: NDArray[np.bool_], d: NDArray, s: NDArray, bgu: NDArray, lev
     centre = dist >= max(1.5, 0.6 * half)
     shading = (float(d[rim].mean() - d[centre].mean())
                if cv2.countNonZero(rim.view(np.uint8)) and cv2.countNonZero(centre.view(np.uint8)) else 0.0)
-    return dict(shape, median_darkness=float(_median(d[mask])), darkness_std=float(np.std(inner)),
-                texture=texture, edge_sharpness=sharp, width_cv=wcv, shading=shading)
+    out = dict(shape, median_darkness=float(_median(d[mask])), darkness_std=float(np.std(inner)),
+               texture=texture, edge_sharpness=sharp, width_cv=wcv, shading=shading)
+    if bands:
+        periodicity, amplitude = band_features(mask, s)
+        out.update(band_periodicity=periodicity, band_amplitude=amplitude / max(bgl * level, 1.0))
+    return out
 
 
 def _shipped_acceptance() -> AcceptanceModel:
