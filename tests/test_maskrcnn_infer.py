@@ -13,7 +13,7 @@ from pestloc.segmentation.base import ScaleHint
 from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
 
 SCALE = ScaleHint(focal_px=2500.0)
-F1_FLOOR = 0.85  # measured 0.957 (22 of 24 larvae, no false positive) with the shipped model
+F1_FLOOR = 0.85  # measured 0.936 (22 of 24 larvae, 1 false positive) with the shipped model (session 8's: 0.957)
 
 
 def bar_image(x0=300, x1=460, y0=200, y1=214, shape=(480, 800)):

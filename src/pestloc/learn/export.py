@@ -71,7 +71,7 @@ def export_onnx(checkpoint: str | Path, out: str | Path, *, opset: int = 17, inf
     # the latest validated epoch (with `--val-every`, an interrupted run may end on one without)
     last_val = next((h["val"] for h in reversed(ck.get("history") or []) if h.get("val")), {})
     summary = {"iteration": ck.get("iteration"), "best_ap50": ck.get("best_ap50"),
-               "score_threshold": last_val.get("score_threshold"),
+               "score_threshold": last_val.get("score_threshold"), "val": last_val,
                "train": ck.get("train"), "history": ck.get("history", [])[-1:], **(info or {})}
     for key, value in (("pestloc_config", cfg.to_dict()), ("pestloc_info", summary)):
         prop = m.metadata_props.add()
