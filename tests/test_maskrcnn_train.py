@@ -47,6 +47,16 @@ def test_export_matches_torch(overfit):
     r = compare_torch_onnx(root / "run" / "last.pt", onnx_path, imgs)
     assert r["torch_detections"] == r["onnx_detections"] >= 2
     assert r["min_iou"] >= 0.99, r
+    # the model file records the latest validation of its weights (threshold and metrics)
+    import json
+
+    import onnx
+    ck = torch.load(root / "run" / "last.pt", weights_only=False)
+    ck["history"] = [{"epoch": 1, "val": {"AP50": 0.25, "score_threshold": 0.6}}, {"epoch": 2}]
+    torch.save(ck, root / "validated.pt")
+    meta = {p.key: p.value for p in onnx.load(export_onnx(root / "validated.pt", root / "v.onnx")).metadata_props}
+    info = json.loads(meta["pestloc_info"])
+    assert info["val"] == {"AP50": 0.25, "score_threshold": 0.6} and info["score_threshold"] == 0.6
 
 
 def test_resume_continues_from_the_checkpoint(overfit):
