@@ -61,8 +61,18 @@ def test_rings_outside_the_lag_range_do_not_count():
 def test_too_short_or_empty_bodies_give_zeros():
     mask = np.zeros((30, 30), bool)
     assert band_features(mask, np.zeros((30, 30), np.float32)) == (0.0, 0.0)
-    mask[10:16, 5:5 + int(MIN_LENGTH_PX)] = True
-    assert band_features(mask, np.full((30, 30), 100, np.float32)) == (0.0, 0.0)
+    # a ringed body just too short for the guard gives zeros; the same rings over a longer body do not
+    short, img = _tube(4.0, length=int(MIN_LENGTH_PX), width=6, noise=2.0)
+    assert band_features(short, img) == (0.0, 0.0)
+    long_, img = _tube(4.0, length=80, width=6, noise=2.0)
+    assert band_features(long_, img) != (0.0, 0.0)
+
+
+def test_masks_of_any_dtype_and_clean_rings():
+    mask, img = _tube(15.0)
+    per, amp = band_features(mask, img)
+    assert band_features(mask.astype(np.int64), img) == (per, amp) == band_features(mask.astype(np.uint8), img)
+    assert 0.9 < per <= 1.0
 
 
 def test_body_path_follows_a_bent_body_end_to_end():

@@ -683,6 +683,8 @@ def body_path(mask_crop: NDArray[np.bool_], *, smoothing_sigma_px: float = 2.0,
     end-to-end skeleton path is taken, as `strike_point` takes it for an
     uncurled body (no hole filling, no end extension), then smoothed with
     a Gaussian of `smoothing_sigma_px` samples (at most half the body width).
+    A ring (a curled body) is not walked round: the path is the skeleton's
+    longest end-to-end path, part of the ring.
 
     Parameters
     ----------

@@ -72,8 +72,10 @@ def fit_nir(
                                                          "suppression; docs/segmentation.md)."),
     features: str = typer.Option("base", "--features", help="base: the ten base features (the shipped "
                                                             "model's); bands: also the banding along the body "
-                                                            "(periodicity, amplitude; about 1 ms more per "
-                                                            "candidate; docs/segmentation.md)."),
+                                                            "(periodicity, amplitude; docs/segmentation.md). "
+                                                            "The bands are measured while collecting either "
+                                                            "way; a bands model costs `nir` about 1 ms more "
+                                                            "per candidate."),
 ) -> None:
     """Fit which `nir` candidates are larvae (a logistic regression) and report it against the hand-set rule."""
     from ..io import read_calibration

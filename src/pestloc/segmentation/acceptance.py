@@ -191,8 +191,8 @@ class AcceptanceModel:
         try:
             feats = _check_features(feats)
         except ValueError:
-            raise InputError(f"{name}: features {feats} are not names of this version's {list(ALL_FEATURES)} "
-                             "in that order") from None
+            raise InputError(f"{name}: features {feats} must be a non-empty list of distinct names of this "
+                             f"version's {list(ALL_FEATURES)}, in that order") from None
         if d.get("degree") not in (1, 2):
             raise InputError(f"{name}: malformed model (degree {d.get('degree')!r}, expected 1 or 2)")
         try:

@@ -52,7 +52,7 @@ NOISE_FLOOR = 0.25           # rms grey levels added to the profile's energy in 
 
 
 def band_features(mask: NDArray[np.bool_], image: NDArray[np.float32]) -> tuple[float, float]:
-    """Periodicity (-1..1) and amplitude (image units) of the banding along a body mask.
+    """Periodicity (at most 1) and amplitude (image units) of the banding along a body mask.
 
     Parameters
     ----------
@@ -63,8 +63,11 @@ def band_features(mask: NDArray[np.bool_], image: NDArray[np.float32]) -> tuple[
     Returns
     -------
     periodicity, amplitude : float
-        See the module docstring; ``(0.0, 0.0)`` for a too short path.
+        See the module docstring; ``(0.0, 0.0)`` for a too short path. The
+        periodicity is clipped at 1 (the lag correction ``n / (n - k)`` can
+        push clean rings slightly past it).
     """
+    mask = np.asarray(mask, bool)
     path, cum = body_path(mask)
     if len(path) < 3 or cum[-1] < MIN_LENGTH_PX:
         return 0.0, 0.0
@@ -96,4 +99,4 @@ def band_features(mask: NDArray[np.bool_], image: NDArray[np.float32]) -> tuple[
         return 0.0, float(np.std(r))
     energy += n * NOISE_FLOOR ** 2
     periodicity = max(float(r[:-k] @ r[k:]) / energy * n / (n - k) for k in lags)
-    return periodicity, float(np.std(r))
+    return min(periodicity, 1.0), float(np.std(r))
