@@ -18,7 +18,9 @@ and off) on the default scenes, and prints the 3D error on the unflagged
 larvae it detects, with and without the shadow trim of the `nir` masks and
 the continuation check (``LocatorConfig.continuation_check``, off by default;
 and with ``--maskrcnn``, with and without growing its box-cut mask ends, and
-with the continuation check). ``--compare-nir OLD_NIR.py`` also scores
+with the continuation check; ``--edge-refiner R.onnx`` adds the row
+``maskrcnn+edge``, the same model with that learned edge refiner, and
+then the row ``maskrcnn`` runs without one). ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
 so that timings on a loaded machine compare. ``nir`` accepts its candidates
 by the shipped learned model (the default since session 20);
@@ -141,6 +143,9 @@ def main() -> None:
                     help="another version of nir.py (e.g. a copy of the old one): also scored and timed in this run")
     ap.add_argument("--maskrcnn", default=None, metavar="MODEL.onnx",
                     help="also score and time the maskrcnn segmenter ('shipped' for the packaged model)")
+    ap.add_argument("--edge-refiner", default=None, metavar="REFINER.onnx",
+                    help="with --maskrcnn: row maskrcnn without any edge refiner, row maskrcnn+edge with this one "
+                         "('shipped' for the packaged one)")
     ap.add_argument("--ap", action="store_true", help="also compute COCO mask AP / AP50 / AP75 per row")
     args = ap.parse_args()
     import numba
@@ -169,9 +174,13 @@ def main() -> None:
         spec.loader.exec_module(mod)
         segs["nir-cmp"] = mod.NirSegmenter(scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
     if args.maskrcnn is not None:
-        from pestloc.segmentation.maskrcnn import MaskRcnnSegmenter
-        segs["maskrcnn"] = MaskRcnnSegmenter(None if args.maskrcnn == "shipped" else args.maskrcnn,
-                                             scale=ScaleHint(cal.left.fx, (400.0, 600.0)), threads=args.threads)
+        from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
+        model = None if args.maskrcnn == "shipped" else args.maskrcnn
+        plain = MaskRcnnConfig() if args.edge_refiner is None else MaskRcnnConfig(edge_refiner=None)
+        segs["maskrcnn"] = MaskRcnnSegmenter(model, config=plain, scale=hint, threads=args.threads)
+        if args.edge_refiner is not None:
+            segs["maskrcnn+edge"] = MaskRcnnSegmenter(model, config=MaskRcnnConfig(edge_refiner=args.edge_refiner),
+                                                      scale=hint, threads=args.threads)
     roi = tuple(args.roi)
     seeds = range(*args.seeds)
     tag = lambda name: f"{'test' if seeds.start >= 1000 else 'tune'}_{name}"  # noqa: E731
@@ -249,12 +258,11 @@ def main() -> None:
         loc = Locator(rig, segmenter=untrimmed)
         _print_3d("nir, no shadow trim", scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
         if "maskrcnn" in segs:
-            from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
-            for name, seg in (("maskrcnn", segs["maskrcnn"]),
-                              ("maskrcnn, cut ends not grown", MaskRcnnSegmenter(
-                                  None if args.maskrcnn == "shipped" else args.maskrcnn,
-                                  config=MaskRcnnConfig(extend_cut_ends=False),
-                                  scale=ScaleHint(cal.left.fx, (400.0, 600.0)), threads=args.threads))):
+            extra = [("maskrcnn+edge", segs["maskrcnn+edge"])] if "maskrcnn+edge" in segs else []
+            for name, seg in [("maskrcnn", segs["maskrcnn"])] + extra + [
+                    ("maskrcnn, cut ends not grown", MaskRcnnSegmenter(
+                        model, config=replace(segs["maskrcnn"].config, extend_cut_ends=False),
+                        scale=hint, threads=args.threads))]:
                 loc = Locator(rig, segmenter=seg)
                 _print_3d(name, scenes, [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
             loc = Locator(rig, segmenter=segs["maskrcnn"], config=replace(LocatorConfig(), continuation_check=True))

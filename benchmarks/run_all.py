@@ -32,7 +32,7 @@ ORDER = ("thinning", "matching", "synth", "segmentation")  # known scripts first
 QUICK_ARGS = {"thinning": ["--n", "10", "--repeat", "3"], "matching": ["--targets", "8", "--repeats", "1"],
               "synth": ["--pairs", "1"], "segmentation": ["--seeds", "1000", "1010", "--empty", "10", "--colour", "5"],
               "training": ["--scenes", "2", "--iters", "4", "--rounds", "1"]}
-FULL_ARGS = {"segmentation": ["--stereo", "--maskrcnn", "shipped", "--ap"]}   # the README's segmentation table
+FULL_ARGS = {"segmentation": ["--stereo", "--maskrcnn", "shipped", "--edge-refiner", "shipped", "--ap"]}   # the README's segmentation table
 
 
 def scripts() -> list[tuple[str, Path]]:

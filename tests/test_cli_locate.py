@@ -242,3 +242,23 @@ def test_locate_with_a_fitted_nir_acceptance_model(tmp_path, data, capsys):
     (tmp_path / "bad.json").write_text(json.dumps(bad))
     assert main(base + ["--nir-acceptance", str(tmp_path / "bad.json"), "--out", str(tmp_path / "e.json")]) == 2
     _one_line_error(capsys, "bad.json", "malformed")
+
+
+def test_locate_edge_refiner_option(tmp_path, data, capsys):
+    """--edge-refiner is maskrcnn's: 'shipped' changes the masks of the same detections, 'none' is off,
+    a bad file or another segmenter is one clear error."""
+    _, dirs = data
+    d = dirs[0]
+    base = ["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(d / "calib.json"),
+            "--segmenter", "maskrcnn"]
+    assert main(base + ["--edge-refiner", "none", "--out", str(tmp_path / "a.json")]) == 0
+    assert main(base + ["--edge-refiner", "shipped", "--out", str(tmp_path / "b.json")]) == 0
+    a, b = (json.loads((tmp_path / n).read_text())["targets"] for n in ("a.json", "b.json"))
+    assert len(a) == len(b) >= 1
+    assert [t["score"] for t in a] == [t["score"] for t in b]
+    assert [t["mask_rle"] for t in a] != [t["mask_rle"] for t in b]
+    capsys.readouterr()
+    assert main(base + ["--edge-refiner", str(tmp_path / "missing.onnx"), "--out", str(tmp_path / "c.json")]) != 0
+    _one_line_error(capsys, "does not exist")
+    assert main(base[:-2] + ["--edge-refiner", "shipped", "--out", str(tmp_path / "c.json")]) != 0
+    _one_line_error(capsys, "--edge-refiner is for --segmenter maskrcnn")

@@ -17,7 +17,7 @@ from . import __version__
 from .errors import PestLocError
 
 _COMMANDS = ("calibrate", "synth", "locate", "demo", "evaluate", "bench", "dataset", "train", "export",
-             "fit_nir")
+             "fit_nir", "train_refiner")
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Locate caterpillars in calibrated stereo pairs: 3D laser strike points in mm.")

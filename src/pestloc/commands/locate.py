@@ -21,7 +21,8 @@ def register(app: typer.Typer) -> None:
 
 
 def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
-                  centroid_search: bool = False, continuation_check: bool = False, nir_acceptance: str | None = None):
+                  centroid_search: bool = False, continuation_check: bool = False, nir_acceptance: str | None = None,
+                  edge_refiner: str | None = None):
     from ..pipeline import Locator, LocatorConfig
     from ..rectification import StereoRig
     from ..segmentation import available
@@ -29,6 +30,8 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         raise InputError(f"--segmenter must be one of {sorted(available())}, got {segmenter!r}")
     if nir_acceptance is not None and segmenter not in ("nir", "nir-learned"):   # not nir-thresholds
         raise InputError(f"--nir-acceptance is for --segmenter nir or nir-learned, not {segmenter}")
+    if edge_refiner is not None and segmenter != "maskrcnn":
+        raise InputError(f"--edge-refiner is for --segmenter maskrcnn, not {segmenter}")
     rig = StereoRig.from_calibration(io.read_calibration(calib))
     try:
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
@@ -45,6 +48,12 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         from ..segmentation.nir import NirConfig, NirSegmenter
         model = shipped_acceptance() if nir_acceptance == "shipped" else AcceptanceModel.load(nir_acceptance)
         seg = NirSegmenter(NirConfig().with_acceptance(model), scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
+    if edge_refiner is not None:
+        from ..segmentation.base import ScaleHint
+        from ..segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
+        choice = None if edge_refiner == "none" else edge_refiner
+        seg = MaskRcnnSegmenter(config=MaskRcnnConfig(edge_refiner=choice),
+                                scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
     return Locator(rig, segmenter=seg, config=cfg, robot_from_camera=robot), segmenter == "truth"
 
 
@@ -98,10 +107,14 @@ def locate(
         None, "--nir-acceptance",
         help="Accept nir candidates by this learned model: a `pestloc fit-nir` JSON, or 'shipped' (the default "
              "model, fitted on generator scenes; a file named so: ./shipped)."),
+    edge_refiner: str = typer.Option(
+        None, "--edge-refiner",
+        help="maskrcnn's learned edge refiner: a `pestloc train-refiner` .onnx, 'shipped' or 'none' "
+             "(default: the segmenter's own setting, docs/maskrcnn.md)."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
-                                   centroid_search, continuation_check, nir_acceptance)
+                                   centroid_search, continuation_check, nir_acceptance, edge_refiner)
     lp, rp = Path(left), Path(right)
     many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
     if not many:

@@ -66,6 +66,8 @@ class MaskRcnnConfig:
     min_area_px: int = 40
     min_texture: float = 0.037           # `body_texture` floor: smooth dark veins out (0: off); tuning
                                          # seeds 0-199: 10 -> 4 vein FPs for 1 of 473 larvae (docs/maskrcnn.md)
+    edge_refiner: str | None = None      # the learned edge refiner run on each output mask
+                                         # (`edge_refiner.EdgeRefiner`): "shipped", an .onnx path, or None
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
     layout: CropLayout = field(default_factory=CropLayout)
 
@@ -78,6 +80,8 @@ class MaskRcnnConfig:
             raise ValueError(f"`min_texture` must be in [0, 1), got {self.min_texture}")
         if not (np.isfinite(self.extend_reach) and 0 < self.extend_reach <= 3):
             raise ValueError(f"`extend_reach` must be in (0, 3] body widths, got {self.extend_reach}")
+        if self.edge_refiner is not None and not (isinstance(self.edge_refiner, str) and self.edge_refiner):
+            raise ValueError(f"`edge_refiner` must be 'shipped', a file path or None, got {self.edge_refiner!r}")
 
 
 class OnnxRunner:
@@ -155,6 +159,11 @@ class MaskRcnnSegmenter:
         self.last_stats: dict = {}
         self.keep_ranked = bool(keep_ranked)
         self.last_ranked: list[Instance] = []
+        self.edge_refiner = None
+        if cfg.edge_refiner is not None:
+            from .edge_refiner import EdgeRefiner
+            self.edge_refiner = EdgeRefiner(None if cfg.edge_refiner == "shipped" else cfg.edge_refiner,
+                                            threads=threads)
 
     # ------------------------------------------------------------ public
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
@@ -216,6 +225,8 @@ class MaskRcnnSegmenter:
             y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
             ox, oy = d["offset"]
             out.append(Instance(m[y0:y1, x0:x1].copy(), (int(ox + x0), int(oy + y0)), float(d["score"])))
+        if self.edge_refiner is not None:
+            out = self.edge_refiner(grey, out)
         return out, smooth
 
     # ----------------------------------------------------------- helpers

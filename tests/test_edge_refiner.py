@@ -1,0 +1,170 @@
+"""The learned edge refiner: its inputs, where it may change a mask, the shipped net, training and export."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from pestloc.errors import InputError
+from pestloc.segmentation.edge_refiner import (BAND_PX, DEFAULT_REFINER, EdgeRefiner, apply_logits,
+                                               refine_inputs)
+from pestloc.types import Instance
+
+
+def body_image(shape=(120, 200), body=((40, 60), (160, 64)), width=12, leaf=180, dark=90):
+    """A leaf-grey image with one dark diagonal bar; returns the image and the bar's true mask."""
+    img = np.full(shape, leaf, np.uint8)
+    truth = np.zeros(shape, np.uint8)
+    cv2.line(truth, body[0], body[1], 1, width)
+    img[truth > 0] = dark
+    img = cv2.GaussianBlur(img, (0, 0), 1.2)
+    return img, truth > 0
+
+
+def as_instance(mask, score=0.9):
+    ys, xs = np.nonzero(mask)
+    y0, x0 = ys.min(), xs.min()
+    return Instance(mask[y0:ys.max() + 1, x0:xs.max() + 1].copy(), (int(x0), int(y0)), score)
+
+
+def test_inputs_are_darkness_over_the_body_level_and_a_signed_mask():
+    img, truth = body_image()
+    prep = refine_inputs(img, as_instance(truth))
+    assert prep is not None
+    (X0, Y0), x, band, mask = prep
+    assert x.shape == (2,) + mask.shape and x.dtype == np.float32
+    win_truth = truth[Y0:Y0 + mask.shape[0], X0:X0 + mask.shape[1]]
+    assert np.array_equal(mask, win_truth)
+    assert set(np.unique(x[1])) == {-1.0, 1.0}
+    inner = cv2.erode(win_truth.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert abs(np.median(x[0][inner]) - 1.0) < 0.15          # the body about 1
+    assert abs(np.median(x[0][~mask]) - 0.0) < 0.05          # the leaf about 0
+    # the band: only pixels near the rim, on both sides
+    dist_in = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    dist_out = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
+    assert band[mask].any() and band[~mask].any()
+    assert dist_in[band & mask].max() <= BAND_PX + 1 and dist_out[band & ~mask].max() <= BAND_PX + 1
+    assert not band[dist_in > BAND_PX + 1].any()
+
+
+def test_inputs_are_none_where_there_is_nothing_to_refine():
+    img, truth = body_image()
+    flat = np.full_like(img, 180)
+    assert refine_inputs(flat, as_instance(truth)) is None                  # no darker body
+    assert refine_inputs(np.zeros_like(img), as_instance(truth)) is None    # black leaf
+    assert refine_inputs(img, Instance(np.zeros((5, 5), bool), (10, 10))) is None
+
+
+def test_only_the_band_changes_and_one_piece_is_kept():
+    mask = np.zeros((40, 60), bool)
+    mask[10:30, 10:50] = True
+    band = np.zeros_like(mask)
+    band[8:12, :] = True
+    logit = np.full(mask.shape, 5.0, np.float32)        # the net says "in" everywhere
+    logit[0:3, 0:3] = 5.0
+    new = apply_logits(logit, band, mask)
+    assert np.array_equal(new[12:], mask[12:])           # off the band: the input
+    assert new[8:12].all()                               # on it: the net
+    # a piece that does not touch the input is dropped
+    band2 = np.zeros_like(mask)
+    band2[0:3, 0:3] = True
+    assert np.array_equal(apply_logits(logit, band2, mask), mask)
+    # the net emptying the mask gives the input back
+    assert np.array_equal(apply_logits(np.full(mask.shape, -5.0, np.float32), np.ones_like(mask), mask), mask)
+
+
+def test_bad_refiner_files_give_clear_errors(tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(InputError, match="cannot load edge refiner"):
+        EdgeRefiner(bad)
+    with pytest.raises(InputError, match="does not exist"):
+        EdgeRefiner(tmp_path / "missing.onnx")
+    from pestloc.segmentation.maskrcnn import DEFAULT_MODEL
+    with pytest.raises(InputError, match="not a pestloc edge refiner"):
+        EdgeRefiner(DEFAULT_MODEL)
+    with pytest.raises(ValueError, match="min_agreement"):
+        EdgeRefiner(DEFAULT_REFINER, min_agreement=1.5)
+    from pestloc.segmentation.maskrcnn import MaskRcnnConfig
+    with pytest.raises(ValueError, match="edge_refiner"):
+        MaskRcnnConfig(edge_refiner="")
+
+
+def test_shipped_refiner_improves_the_shipped_models_masks():
+    """On held-out generator scenes (seeds 7100+), the refined masks fit the true ones better."""
+    from pestloc.segmentation.base import ScaleHint
+    from pestloc.segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
+    from pestloc.synthetic import PRESETS, make_scene
+
+    hint = ScaleHint(2500.0, (400.0, 600.0))
+    plain = MaskRcnnSegmenter(config=MaskRcnnConfig(edge_refiner=None), scale=hint)
+    refined = MaskRcnnSegmenter(config=MaskRcnnConfig(edge_refiner="shipped"), scale=hint)
+    before, after = [], []
+    for s in range(7100, 7104):
+        sc = make_scene(PRESETS["default"], roi=(768, 512, 1536, 1024), rng=s, n_larvae=4, right=False)
+        gt = [sc.left_instances == k for k in np.unique(sc.left_instances)[1:]]
+        for found, into in ((plain.segment(sc.left), before), (refined.segment(sc.left), after)):
+            for g in gt:
+                ious = [(f & g).sum() / (f | g).sum() for f in (i.full_mask(sc.left.shape[:2]) for i in found)]
+                if ious and max(ious) >= 0.5:
+                    into.append(max(ious))
+    assert len(before) >= 10 and abs(len(after) - len(before)) <= 1
+    assert np.mean(after) >= np.mean(before) + 0.02, (np.mean(before), np.mean(after))
+
+
+torch = pytest.importorskip("torch")
+
+
+def test_a_short_training_run_learns_to_pull_a_grown_rim_back_and_exports_exactly(tmp_path):
+    """Masks grown by 2 px: a few hundred steps teach the net the edge; ONNX gives torch's logits."""
+    from pestloc.learn.edge_refine import RefinerTrainConfig, _net, export_refiner, train_refiner
+
+    rng = np.random.default_rng(0)
+    wins = []
+    for k in range(12):
+        a = (int(rng.integers(20, 60)), int(rng.integers(20, 100)))
+        b = (int(rng.integers(140, 180)), int(rng.integers(20, 100)))
+        img, truth = body_image(body=(a, b), width=int(rng.integers(8, 16)))
+        img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+        grown = cv2.dilate(truth.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        (X0, Y0), x, band, mask = refine_inputs(img, as_instance(grown))
+        h, w = mask.shape
+        wins.append({"x": x, "band": band, "target": truth[Y0:Y0 + h, X0:X0 + w], "iou": 0.0, "band_px": BAND_PX})
+    net, log = train_refiner(wins[:9], RefinerTrainConfig(iterations=300, batch_size=16, threads=2))
+    assert log["windows"] == 9 and log["band_px"] == BAND_PX and log["loss"] < 0.3
+    path = export_refiner(net, tmp_path / "r.onnx", log)
+    ref = EdgeRefiner(path, threads=1)
+    assert ref.info["windows"] == 9
+    gains = []
+    for wnd in wins[9:]:
+        lg = ref.logits(wnd["x"])
+        with torch.no_grad():
+            lt = net(torch.from_numpy(wnd["x"][None])).numpy()[0, 0]
+        assert np.abs(lg - lt).max() < 1e-3
+        m = wnd["x"][1] > 0
+        new = apply_logits(lg, wnd["band"], m)
+        iou = lambda u: (u & wnd["target"]).sum() / (u | wnd["target"]).sum()   # noqa: E731
+        gains.append(iou(new) - iou(m))
+    assert min(gains) > 0.05, gains
+    assert sum(p.numel() for p in _net(16).parameters()) < 10_000
+
+
+def test_train_refiner_command(tmp_path, capsys):
+    from pestloc.cli import main
+
+    data = tmp_path / "d"
+    assert main(["synth", "--out", str(data), "--scenes", "2", "--seed", "7200", "--roi", "768", "512",
+                 "1536", "1024", "--left-only"]) == 0
+    out = tmp_path / "r.onnx"
+    assert main(["train-refiner", str(data), "--out", str(out), "--iterations", "20", "--threads", "2"]) == 0
+    assert out.is_file() and out.with_suffix(".json").is_file()
+    info = EdgeRefiner(out).info
+    assert info["config"]["iterations"] == 20 and info["band_px"] == BAND_PX and info["windows"] >= 2
+    capsys.readouterr()
+    assert main(["train-refiner", str(data), "--out", str(out), "--band-px", "0"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error:") and "--band-px" in err[-1]
+    assert main(["train-refiner", str(tmp_path / "nowhere"), "--out", str(out)]) != 0
+    assert "not found" in capsys.readouterr().err
