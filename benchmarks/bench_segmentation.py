@@ -18,9 +18,9 @@ and off) on the default scenes, and prints the 3D error on the unflagged
 larvae it detects, with and without the shadow trim of the `nir` masks and
 the continuation check (``LocatorConfig.continuation_check``, off by default;
 and with ``--maskrcnn``, with and without growing its box-cut mask ends, and
-with the continuation check; ``--edge-refiner R.onnx`` adds the row
-``maskrcnn+edge``, the same model with that learned edge refiner, and
-then the row ``maskrcnn`` runs without one). ``--compare-nir OLD_NIR.py`` also scores
+with the continuation check; ``--edge-refiner R.onnx`` adds the rows
+``maskrcnn+edge`` and ``nir+edge``, the same segmenters with that learned
+edge refiner, and then the row ``maskrcnn`` runs without one). ``--compare-nir OLD_NIR.py`` also scores
 and times another version of the nir module (``nir-cmp``) in the same run,
 so that timings on a loaded machine compare. ``nir`` accepts its candidates
 by the shipped learned model (the default since session 20);
@@ -181,6 +181,8 @@ def main() -> None:
         if args.edge_refiner is not None:
             segs["maskrcnn+edge"] = MaskRcnnSegmenter(model, config=MaskRcnnConfig(edge_refiner=args.edge_refiner),
                                                       scale=hint, threads=args.threads)
+    if args.edge_refiner is not None:
+        segs["nir+edge"] = NirSegmenter(NirConfig(edge_refiner=args.edge_refiner), scale=hint)
     roi = tuple(args.roi)
     seeds = range(*args.seeds)
     tag = lambda name: f"{'test' if seeds.start >= 1000 else 'tune'}_{name}"  # noqa: E731
@@ -244,6 +246,9 @@ def main() -> None:
                   f"prec {det['precision'] or 0:.3f} rec {det['recall'] or 0:.3f} fp {det['fp']} {r['fp_kinds']}")
             if hole == LocatorConfig().hole_check:            # the default pipeline, as users run it
                 _print_3d("nir", scenes, res)
+        if "nir+edge" in segs:
+            _print_3d("nir+edge", scenes, [to_result_dict(Locator(rig, segmenter=segs["nir+edge"]).locate(
+                s["left"], s["right"])) for s in scenes])
         loc = Locator(rig, segmenter=segs["nir"], config=replace(LocatorConfig(), continuation_check=True))
         _print_3d("nir, continuation check on", scenes,
                   [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])

@@ -245,7 +245,7 @@ def test_locate_with_a_fitted_nir_acceptance_model(tmp_path, data, capsys):
 
 
 def test_locate_edge_refiner_option(tmp_path, data, capsys):
-    """--edge-refiner is maskrcnn's: 'shipped' changes the masks of the same detections, 'none' is off,
+    """--edge-refiner (maskrcnn, nir): 'shipped' changes the masks of the same detections, 'none' is off,
     a bad file or another segmenter is one clear error."""
     _, dirs = data
     d = dirs[0]
@@ -260,5 +260,11 @@ def test_locate_edge_refiner_option(tmp_path, data, capsys):
     capsys.readouterr()
     assert main(base + ["--edge-refiner", str(tmp_path / "missing.onnx"), "--out", str(tmp_path / "c.json")]) != 0
     _one_line_error(capsys, "does not exist")
-    assert main(base[:-2] + ["--edge-refiner", "shipped", "--out", str(tmp_path / "c.json")]) != 0
-    _one_line_error(capsys, "--edge-refiner is for --segmenter maskrcnn")
+    assert main(base[:-2] + ["--segmenter", "otsu", "--edge-refiner", "shipped", "--out", str(tmp_path / "c.json")]) != 0
+    _one_line_error(capsys, "--edge-refiner is for --segmenter maskrcnn or nir")
+    nir = base[:-2]                                   # nir, the default segmenter, takes it too
+    assert main(nir + ["--out", str(tmp_path / "d.json")]) == 0
+    assert main(nir + ["--edge-refiner", "shipped", "--out", str(tmp_path / "e.json")]) == 0
+    d_, e_ = (json.loads((tmp_path / n).read_text())["targets"] for n in ("d.json", "e.json"))
+    assert len(d_) == len(e_) >= 1 and [t["score"] for t in d_] == [t["score"] for t in e_]
+    assert [t["mask_rle"] for t in d_] != [t["mask_rle"] for t in e_]

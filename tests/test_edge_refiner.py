@@ -168,3 +168,30 @@ def test_train_refiner_command(tmp_path, capsys):
     assert err[-1].startswith("error:") and "--band-px" in err[-1]
     assert main(["train-refiner", str(tmp_path / "nowhere"), "--out", str(out)]) != 0
     assert "not found" in capsys.readouterr().err
+
+
+def test_the_shipped_refiner_also_fits_nir_masks_better():
+    """`NirConfig(edge_refiner="shipped")`: the same detections, rims closer to the truth (seeds 7100+)."""
+    from pestloc.segmentation.nir import NirConfig, NirSegmenter
+    from pestloc.segmentation.base import ScaleHint
+    from pestloc.synthetic import PRESETS, make_scene
+
+    with pytest.raises(ValueError, match="edge_refiner"):
+        NirConfig(edge_refiner="")
+    hint = ScaleHint(2500.0, (400.0, 600.0))
+    plain, refined = NirSegmenter(scale=hint), NirSegmenter(NirConfig(edge_refiner="shipped"), scale=hint)
+    before, after = [], []
+    for s in range(7100, 7104):
+        sc = make_scene(PRESETS["default"], roi=(768, 512, 1536, 1024), rng=s, n_larvae=4, right=False)
+        gt = [sc.left_instances == k for k in np.unique(sc.left_instances)[1:]]
+        a, b = plain.segment(sc.left), refined.segment(sc.left)
+        assert len(a) == len(b) and [t.score for t in a] == [t.score for t in b]
+        for t, u in zip(a, b):
+            fa, fb = t.full_mask(sc.left.shape[:2]), u.full_mask(sc.left.shape[:2])
+            ious = [((fa & g).sum() / (fa | g).sum(), (fb & g).sum() / (fb | g).sum()) for g in gt]
+            k = int(np.argmax([x[0] for x in ious]))
+            if ious[k][0] >= 0.5:
+                before.append(ious[k][0])
+                after.append(ious[k][1])
+    assert len(before) >= 6
+    assert np.mean(after) >= np.mean(before) + 0.01, (np.mean(before), np.mean(after))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -30,8 +31,8 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         raise InputError(f"--segmenter must be one of {sorted(available())}, got {segmenter!r}")
     if nir_acceptance is not None and segmenter not in ("nir", "nir-learned"):   # not nir-thresholds
         raise InputError(f"--nir-acceptance is for --segmenter nir or nir-learned, not {segmenter}")
-    if edge_refiner is not None and segmenter != "maskrcnn":
-        raise InputError(f"--edge-refiner is for --segmenter maskrcnn, not {segmenter}")
+    if edge_refiner is not None and segmenter not in ("maskrcnn", "nir", "nir-learned", "nir-thresholds"):
+        raise InputError(f"--edge-refiner is for --segmenter maskrcnn or nir, not {segmenter}")
     rig = StereoRig.from_calibration(io.read_calibration(calib))
     try:
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
@@ -42,16 +43,21 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         raise InputError(str(e)) from None
     robot = io.read_extrinsics(extrinsics) if extrinsics else None
     seg = "nir" if segmenter == "truth" else segmenter
-    if nir_acceptance is not None:
+    choice = None if edge_refiner in (None, "none") else edge_refiner
+    if nir_acceptance is not None or (edge_refiner is not None and segmenter.startswith("nir")):
         from ..segmentation.acceptance import AcceptanceModel, shipped_acceptance
         from ..segmentation.base import ScaleHint
         from ..segmentation.nir import NirConfig, NirSegmenter
-        model = shipped_acceptance() if nir_acceptance == "shipped" else AcceptanceModel.load(nir_acceptance)
-        seg = NirSegmenter(NirConfig().with_acceptance(model), scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
-    if edge_refiner is not None:
+        ncfg = NirConfig(edge_refiner=choice)
+        if segmenter == "nir-thresholds":
+            ncfg = replace(ncfg, acceptance=None)
+        elif nir_acceptance is not None:
+            model = shipped_acceptance() if nir_acceptance == "shipped" else AcceptanceModel.load(nir_acceptance)
+            ncfg = ncfg.with_acceptance(model)
+        seg = NirSegmenter(ncfg, scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
+    elif edge_refiner is not None:                      # maskrcnn
         from ..segmentation.base import ScaleHint
         from ..segmentation.maskrcnn import MaskRcnnConfig, MaskRcnnSegmenter
-        choice = None if edge_refiner == "none" else edge_refiner
         seg = MaskRcnnSegmenter(config=MaskRcnnConfig(edge_refiner=choice),
                                 scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
     return Locator(rig, segmenter=seg, config=cfg, robot_from_camera=robot), segmenter == "truth"
@@ -109,8 +115,8 @@ def locate(
              "model, fitted on generator scenes; a file named so: ./shipped)."),
     edge_refiner: str = typer.Option(
         None, "--edge-refiner",
-        help="maskrcnn's learned edge refiner: a `pestloc train-refiner` .onnx, 'shipped' or 'none' "
-             "(default: the segmenter's own setting, docs/maskrcnn.md)."),
+        help="The learned edge refiner of maskrcnn's or nir's masks: a `pestloc train-refiner` .onnx, "
+             "'shipped' or 'none' (default: none; docs/maskrcnn.md)."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,

@@ -147,6 +147,9 @@ class NirConfig:
                                           # the appearance thresholds above (segmentation/acceptance.py): the
                                           # shipped model by default (session 20), a `pestloc fit-nir` model,
                                           # or None for the hand-set thresholds (``nir-thresholds``)
+    edge_refiner: str | None = None       # the learned edge refiner run on each accepted mask
+                                          # (`edge_refiner.EdgeRefiner`; opt-in, session 22): "shipped" (trained
+                                          # on maskrcnn's masks), an .onnx path, or None
     scale: ScaleHint = field(default_factory=ScaleHint)
 
     def with_acceptance(self, model: AcceptanceModel) -> NirConfig:
@@ -194,6 +197,8 @@ class NirConfig:
             raise ValueError(f"`select` must be 'first' or 'best', got {self.select!r}")
         if not 0 <= self.nms_overlap < 1:
             raise ValueError(f"`nms_overlap` must be in [0, 1), got {self.nms_overlap}")
+        if self.edge_refiner is not None and not (isinstance(self.edge_refiner, str) and self.edge_refiner):
+            raise ValueError(f"`edge_refiner` must be 'shipped', a file path or None, got {self.edge_refiner!r}")
         if not 0 < self.min_darkness < self.max_darkness <= 1:
             raise ValueError("need 0 < `min_darkness` < `max_darkness` <= 1, "
                              f"got {self.min_darkness}, {self.max_darkness}")
@@ -231,6 +236,10 @@ class NirSegmenter:
                       * cfg.detect_scale)) | 1
         self._bg_kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
         self._bands = cfg.acceptance is not None and cfg.acceptance.uses_bands   # band features needed
+        self._edge = None
+        if cfg.edge_refiner is not None:
+            from .edge_refiner import EdgeRefiner
+            self._edge = EdgeRefiner(None if cfg.edge_refiner == "shipped" else cfg.edge_refiner)
 
     # ------------------------------------------------------------ public
     def candidates(self, image: NDArray[np.uint8]) -> list[tuple[Instance, dict]]:
@@ -250,7 +259,10 @@ class NirSegmenter:
 
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
         """Larva instances of one ``(H, W)`` grey (or BGR) uint8 image, as mask crops."""
-        return self._segment(image)
+        out = self._segment(image)
+        if self._edge is not None:          # the rims re-decided (`config.edge_refiner`)
+            out = self._edge(check_image(image), out)
+        return out
 
     def _segment(self, image: NDArray[np.uint8], collect: bool = False) -> list[Instance]:
         """`segment`; with `collect`, every refined piece, the shape-passing ones trimmed (`candidates`)."""
