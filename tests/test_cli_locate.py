@@ -262,6 +262,13 @@ def test_locate_edge_refiner_option(tmp_path, data, capsys):
     _one_line_error(capsys, "does not exist")
     assert main(base[:-2] + ["--segmenter", "otsu", "--edge-refiner", "shipped", "--out", str(tmp_path / "c.json")]) != 0
     _one_line_error(capsys, "--edge-refiner is for --segmenter maskrcnn or nir")
+    assert main(base + ["--edge-refiner", " ", "--out", str(tmp_path / "c.json")]) != 0
+    _one_line_error(capsys, "--edge-refiner must be")
+    from pestloc.commands.locate import build_locator
+    for seg, acc, want_acc in (("nir-thresholds", None, False), ("nir", "shipped", True), ("nir-learned", None, True)):
+        loc, _ = build_locator(d / "calib.json", seg, (400.0, 600.0), None, 2.0, None, nir_acceptance=acc,
+                               edge_refiner="shipped")
+        assert loc.segmenter._edge is not None and (loc.segmenter.config.acceptance is not None) == want_acc
     nir = base[:-2]                                   # nir, the default segmenter, takes it too
     assert main(nir + ["--out", str(tmp_path / "d.json")]) == 0
     assert main(nir + ["--edge-refiner", "shipped", "--out", str(tmp_path / "e.json")]) == 0

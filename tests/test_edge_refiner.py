@@ -63,16 +63,59 @@ def test_only_the_band_changes_and_one_piece_is_kept():
     band = np.zeros_like(mask)
     band[8:12, :] = True
     logit = np.full(mask.shape, 5.0, np.float32)        # the net says "in" everywhere
-    logit[0:3, 0:3] = 5.0
     new = apply_logits(logit, band, mask)
     assert np.array_equal(new[12:], mask[12:])           # off the band: the input
     assert new[8:12].all()                               # on it: the net
+    new = apply_logits(-logit, band, mask)               # ... and "out": band pixels inside the mask go
+    assert not new[8:12].any() and np.array_equal(new[12:], mask[12:])
+    # of two pieces the net leaves, the one overlapping the input most is kept
+    cut = np.zeros_like(mask)
+    cut[:, 18:20] = True                                 # a band across the mask, the net says "out"
+    new = apply_logits(np.full(mask.shape, -5.0, np.float32), cut, mask)
+    assert new[10:30, 20:50].all() and not new[:, :20].any()
     # a piece that does not touch the input is dropped
     band2 = np.zeros_like(mask)
     band2[0:3, 0:3] = True
     assert np.array_equal(apply_logits(logit, band2, mask), mask)
     # the net emptying the mask gives the input back
     assert np.array_equal(apply_logits(np.full(mask.shape, -5.0, np.float32), np.ones_like(mask), mask), mask)
+
+
+def test_refine_keeps_multi_piece_masks_and_drops_big_changes(monkeypatch):
+    """A mask in two pieces (a larva cut by a leaf edge) is left alone; so is a change that is not an edge fix."""
+    img, truth = body_image(body=((20, 60), (180, 60)), width=16)
+    ref = EdgeRefiner()
+    two = truth.copy()
+    two[:, 95:103] = False                               # an 8 px gap: two pieces
+    inst = as_instance(two)
+    out = ref.refine(img, inst)
+    assert out.offset_xy == inst.offset_xy and np.array_equal(out.mask, inst.mask)
+    # the guard: a net saying "in" everywhere grows the rim by the band on both sides
+    monkeypatch.setattr(EdgeRefiner, "logits", lambda self, x: np.full(x.shape[1:], 5.0, np.float32))
+    wide = ref.refine(img, as_instance(truth))
+    assert wide.area_px > truth.sum()                    # 16 px wide: IoU about 0.8, accepted
+    thin_img, thin = body_image(body=((20, 60), (180, 60)), width=4)
+    kept = ref.refine(thin_img, as_instance(thin))       # 4 px wide: IoU about 0.5, the input stays
+    assert kept.area_px == thin.sum()
+
+
+def test_logits_see_the_training_padding_at_the_image_edge():
+    """A window cut by the image's edge gets the padding the net was trained on (leaf: 0, mask -1)."""
+    img, truth = body_image(body=((0, 60), (120, 60)), width=12)      # runs off the left edge
+    ref = EdgeRefiner()
+    prep = refine_inputs(img, as_instance(truth))
+    (X0, _), x, band, mask = prep
+    assert X0 == 0 and mask[:, 0].any()
+    lg = ref.logits(x)
+    r = 8
+    xp = np.zeros((2, x.shape[1] + 2 * r, x.shape[2] + 2 * r), np.float32)
+    xp[1] = -1.0
+    xp[:, r:-r, r:-r] = x
+    raw = ref.session.run(None, {ref.session.get_inputs()[0].name: xp[None]})[0][0, 0, r:-r, r:-r]
+    assert np.allclose(lg, raw, atol=1e-5)
+    new = apply_logits(lg, band, mask)
+    iou = (new & mask).sum() / (new | mask).sum()
+    assert iou > 0.8                                      # the true mask in: nearly unchanged
 
 
 def test_bad_refiner_files_give_clear_errors(tmp_path):
@@ -140,8 +183,12 @@ def test_a_short_training_run_learns_to_pull_a_grown_rim_back_and_exports_exactl
     gains = []
     for wnd in wins[9:]:
         lg = ref.logits(wnd["x"])
+        r = 8                                              # the padding `logits` adds, as in training
+        xp = np.zeros((1, 2, wnd["x"].shape[1] + 2 * r, wnd["x"].shape[2] + 2 * r), np.float32)
+        xp[0, 1] = -1.0
+        xp[0, :, r:-r, r:-r] = wnd["x"]
         with torch.no_grad():
-            lt = net(torch.from_numpy(wnd["x"][None])).numpy()[0, 0]
+            lt = net(torch.from_numpy(xp)).numpy()[0, 0, r:-r, r:-r]
         assert np.abs(lg - lt).max() < 1e-3
         m = wnd["x"][1] > 0
         new = apply_logits(lg, wnd["band"], m)
@@ -168,6 +215,10 @@ def test_train_refiner_command(tmp_path, capsys):
     assert err[-1].startswith("error:") and "--band-px" in err[-1]
     assert main(["train-refiner", str(tmp_path / "nowhere"), "--out", str(out)]) != 0
     assert "not found" in capsys.readouterr().err
+    assert main(["train-refiner", str(data), "--out", str(tmp_path / "r.json")]) != 0
+    assert ".onnx" in capsys.readouterr().err
+    assert main(["train-refiner", str(data), "--out", str(out), "--seed", "-1"]) != 0
+    assert "seed" in capsys.readouterr().err
 
 
 def test_the_shipped_refiner_also_fits_nir_masks_better():

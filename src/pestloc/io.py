@@ -239,3 +239,28 @@ def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
             not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(M[:3, :3]) <= 0:
         raise InputError(f"{path}: robot_from_camera must be a 4x4 rigid transform")
     return M
+
+
+def open_onnx(path: str | os.PathLike, *, what: str, needed_by: str, threads: int | None = None):
+    """An ONNX Runtime CPU session of `path` and its custom metadata (str -> str).
+
+    `what` names the file in errors ("model", "edge refiner"), `needed_by`
+    the feature that needs onnxruntime. Raises `InputError` (one line) when
+    onnxruntime is missing, the file does not exist or cannot be loaded.
+    """
+    try:
+        import onnxruntime as ort
+    except ImportError:  # pragma: no cover - depends on the install
+        raise InputError(f"{needed_by} needs onnxruntime: pip install onnxruntime") from None
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} file {path} does not exist")
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = int(threads)
+    so.log_severity_level = 3
+    try:
+        session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types
+        raise InputError(f"cannot load {what} {path}: {str(e).splitlines()[0][:200]}") from None
+    return session, dict(session.get_modelmeta().custom_metadata_map)

@@ -31,6 +31,8 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         raise InputError(f"--segmenter must be one of {sorted(available())}, got {segmenter!r}")
     if nir_acceptance is not None and segmenter not in ("nir", "nir-learned"):   # not nir-thresholds
         raise InputError(f"--nir-acceptance is for --segmenter nir or nir-learned, not {segmenter}")
+    if edge_refiner is not None and not edge_refiner.strip():
+        raise InputError("--edge-refiner must be 'shipped', 'none' or a file")
     if edge_refiner is not None and segmenter not in ("maskrcnn", "nir", "nir-learned", "nir-thresholds"):
         raise InputError(f"--edge-refiner is for --segmenter maskrcnn or nir, not {segmenter}")
     rig = StereoRig.from_calibration(io.read_calibration(calib))

@@ -46,6 +46,8 @@ def train_refiner_cmd(
         raise InputError(f"--band-px must be 1..6, got {band_px}")
     if not 0 < depth_range_mm[0] < depth_range_mm[1]:
         raise InputError(f"--depth-range-mm must be NEAR FAR with 0 < NEAR < FAR, got {depth_range_mm}")
+    if out.suffix.lower() != ".onnx":
+        raise InputError(f"--out must name an .onnx file, got {out}")
     if out.is_dir() or not out.parent.is_dir():
         raise InputError(f"cannot write {out}: " + ("it is a folder" if out.is_dir() else "no such folder"))
     try:

@@ -26,11 +26,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
-from ..segmentation.edge_refiner import BAND_PX, PAD_PX, refine_inputs
+from ..segmentation.edge_refiner import BAND_PX, PAD_PX, REACH_PX, refine_inputs
 from ..segmentation.nir import check_image
 from ..types import Instance
-
-REACH_PX = 8         # the net's receptive radius: dilations 1, 2, 4, 1 of 3x3 kernels
 
 
 @dataclass(frozen=True)
@@ -52,6 +50,10 @@ class RefinerTrainConfig:
             raise ValueError(f"`patch_px` must be at least {2 * REACH_PX + 8}")
         if not (self.lr > 0 and np.isfinite(self.lr)):
             raise ValueError(f"`lr` must be positive, got {self.lr}")
+        if self.seed < 0:
+            raise ValueError(f"`seed` must be >= 0, got {self.seed}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"`threads` must be at least 1, got {self.threads}")
 
 
 def collect_windows(samples: Iterable, segment: Callable[[NDArray[np.uint8]], list[Instance]], *,
@@ -192,9 +194,10 @@ def train_refiner(windows: list[dict], config: RefinerTrainConfig | None = None,
             progress(it, losses[-1])
     model.eval()
     tail = losses[-max(len(losses) // 10, 1):]
-    log = {"config": asdict(cfg), "windows": len(windows), "band_px": bands.pop(), "band_pixels": int(len(centres)),
+    band_px = bands.pop()
+    log = {"config": asdict(cfg), "windows": len(windows), "band_px": band_px, "band_pixels": int(len(centres)),
            "loss": float(np.mean(tail)), "seconds": round(time.perf_counter() - t0, 1),
-           "pad_px": PAD_PX}
+           "pad_px": max(PAD_PX, REACH_PX + band_px)}
     return model, log
 
 

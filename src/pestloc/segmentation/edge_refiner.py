@@ -13,8 +13,8 @@ the mask together:
   to the leaf around the mask, divided by the body's own darkness level (leaf
   about 0, body about 1, whatever the light), and the mask (+1 in, -1 out);
 - output: a logit per pixel; only pixels within `BAND_PX` of the mask's rim
-  may change (deeper inside stays in, farther out stays out), and the piece
-  that overlaps the input mask most is kept; a result that overlaps the
+  may change, and the piece that overlaps the input mask most is kept (a
+  mask in several pieces is left alone); a result that overlaps the
   input less than `MIN_AGREEMENT` (IoU) is not an edge correction, and the
   input stays.
 
@@ -33,9 +33,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
+from ..io import open_onnx
 from ..types import Instance
 
-PAD_PX = 10          # window margin around a mask (the net's reach is 8 px)
+REACH_PX = 8         # the net's receptive radius: 3x3 kernels with dilations 1, 2, 4, 1
+PAD_PX = 10          # window margin around a mask: at least REACH_PX + the band
 BAND_PX = 2          # pixels this close to the mask's rim may change (2 beat 1, 3 and 4 on validation)
 RING_PX = 8          # the leaf level is read in a ring this wide around the mask
 MIN_AGREEMENT = 0.7  # a refined mask must overlap its input this much (IoU), else the input stays
@@ -52,7 +54,8 @@ def refine_inputs(grey: NDArray[np.uint8], inst: Instance, *, pad_px: int = PAD_
     inst : Instance
         The mask to refine.
     pad_px, band_px : int
-        The window's margin around the mask; how close to its rim a pixel may change.
+        The window's margin around the mask (at least `REACH_PX` + `band_px`);
+        how close to its rim a pixel may change.
 
     Returns
     -------
@@ -67,6 +70,7 @@ def refine_inputs(grey: NDArray[np.uint8], inst: Instance, *, pad_px: int = PAD_
     m = inst.mask
     if not m.any():
         return None
+    pad_px = max(pad_px, REACH_PX + band_px)
     ox, oy = inst.offset_xy
     H, W = grey.shape
     X0, Y0 = max(ox - pad_px, 0), max(oy - pad_px, 0)
@@ -98,6 +102,9 @@ def apply_logits(logit: NDArray[np.float32], band: NDArray[np.bool_], mask: NDAr
 
     The piece kept is the 8-connected component overlapping `mask` most;
     when nothing overlaps (the net emptied it), `mask` itself is returned.
+    `mask` is one piece (`EdgeRefiner.refine` leaves masks of several
+    pieces alone); a neck narrower than the band may still be cut, and the
+    smaller side is then dropped.
     """
     new = np.where(band, logit > 0, mask)
     n, lab = cv2.connectedComponents(new.astype(np.uint8), connectivity=8)
@@ -131,36 +138,41 @@ class EdgeRefiner:
         if not 0 <= min_agreement < 1:
             raise ValueError(f"`min_agreement` must be in [0, 1), got {min_agreement}")
         self.min_agreement = float(min_agreement)
-        try:
-            import onnxruntime as ort
-        except ImportError:  # pragma: no cover - depends on the install
-            raise InputError("the edge refiner needs onnxruntime: pip install onnxruntime") from None
         path = Path(path) if path is not None else DEFAULT_REFINER
-        if not path.is_file():
-            raise InputError(f"edge refiner file {path} does not exist")
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = int(threads)
-        so.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types
-            raise InputError(f"cannot load edge refiner {path}: {str(e).splitlines()[0][:200]}") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
+        self.session, meta = open_onnx(path, what="edge refiner", needed_by="the edge refiner", threads=threads)
         if meta.get("pestloc_kind") != "edge_refiner":
             raise InputError(f"{path} is not a pestloc edge refiner (made by `pestloc train-refiner`)")
         self.info = json.loads(meta.get("pestloc_info", "{}"))
         self.band_px = int(self.info.get("band_px", BAND_PX))
+        self.pad_px = int(self.info.get("pad_px", PAD_PX))
         self.path = path
         self._input = self.session.get_inputs()[0].name
 
     def logits(self, x: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Per-pixel logits ``(h, w)`` of one input ``(2, h, w)`` from `refine_inputs`."""
-        return self.session.run(None, {self._input: np.ascontiguousarray(x[None])})[0][0, 0]
+        """Per-pixel logits ``(h, w)`` of one input ``(2, h, w)`` from `refine_inputs`.
+
+        The input is padded by `REACH_PX` as in training (darkness 0, mask -1:
+        outside the window is leaf), so a window cut by the image's edge sees
+        what the net was trained on, not the network's own zero padding.
+        """
+        r = REACH_PX
+        xp = np.empty((1, 2, x.shape[1] + 2 * r, x.shape[2] + 2 * r), np.float32)
+        xp[0, 0], xp[0, 1] = 0.0, -1.0
+        xp[0, :, r:-r, r:-r] = x
+        return self.session.run(None, {self._input: xp})[0][0, 0, r:-r, r:-r]
 
     def refine(self, grey: NDArray[np.uint8], inst: Instance) -> Instance:
-        """`inst` with its rim re-decided (unchanged where `refine_inputs` gives None)."""
-        prep = refine_inputs(grey, inst, band_px=self.band_px)
+        """`inst` with its rim re-decided.
+
+        Unchanged where `refine_inputs` gives None, where the mask is in
+        several pieces (a larva cut by a leaf edge: keeping one piece, or
+        joining them, would hide the ``fragmented`` flag that stops a shot at
+        the visible piece's middle), and where the result overlaps the input
+        less than `min_agreement`.
+        """
+        if cv2.connectedComponents(inst.mask.astype(np.uint8), connectivity=8)[0] > 2:
+            return inst
+        prep = refine_inputs(grey, inst, band_px=self.band_px, pad_px=self.pad_px)
         if prep is None:
             return inst
         (X0, Y0), x, band, mask = prep

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
+from ..io import open_onnx
 from ..learn.crops import CropLayout, ProposalConfig, layout_crops, merge_crops, propose
 from ..types import Instance
 from ..strike import strike_point
@@ -88,22 +89,8 @@ class OnnxRunner:
     """Runs an exported pestloc model with ONNX Runtime on the CPU."""
 
     def __init__(self, path: str | Path, *, threads: int | None = None) -> None:
-        try:
-            import onnxruntime as ort
-        except ImportError:  # pragma: no cover - depends on the install
-            raise InputError("the maskrcnn segmenter needs onnxruntime: pip install onnxruntime") from None
         path = Path(path)
-        if not path.is_file():
-            raise InputError(f"model file {path} does not exist")
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = int(threads)
-        so.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types
-            raise InputError(f"cannot load model {path}: {str(e).splitlines()[0][:200]}") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
+        self.session, meta = open_onnx(path, what="model", needed_by="the maskrcnn segmenter", threads=threads)
         if "pestloc_config" not in meta:
             raise InputError(f"{path} is not a pestloc model (made by `pestloc export`)")
         self.config = json.loads(meta["pestloc_config"])
