@@ -273,6 +273,11 @@ def main() -> None:
             loc = Locator(rig, segmenter=segs["maskrcnn"], config=replace(LocatorConfig(), continuation_check=True))
             _print_3d("maskrcnn, continuation check on", scenes,
                       [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
+            if "maskrcnn+edge" in segs:
+                loc = Locator(rig, segmenter=segs["maskrcnn+edge"],
+                              config=replace(LocatorConfig(), continuation_check=True))
+                _print_3d("maskrcnn+edge, continuation check on", scenes,
+                          [to_result_dict(loc.locate(s["left"], s["right"])) for s in scenes])
 
 
 if __name__ == "__main__":
