@@ -259,9 +259,10 @@ class NirSegmenter:
 
     def segment(self, image: NDArray[np.uint8]) -> list[Instance]:
         """Larva instances of one ``(H, W)`` grey (or BGR) uint8 image, as mask crops."""
-        out = self._segment(image)
+        grey = check_image(image)           # once: `_segment` takes a grey frame as it is
+        out = self._segment(grey)
         if self._edge is not None:          # the rims re-decided (`config.edge_refiner`)
-            out = self._edge(check_image(image), out)
+            out = self._edge(grey, out)
         return out
 
     def _segment(self, image: NDArray[np.uint8], collect: bool = False) -> list[Instance]:
