@@ -79,7 +79,8 @@ def test_batch_keeps_going_past_a_bad_pair(tmp_path, data, capsys):
     assert summary["pairs"][0]["result"] == "p0.json" and (out / "p0.json").is_file()
 
 
-@pytest.mark.parametrize("case", ["missing", "sizes", "calib_size", "bad_calib", "depth", "segmenter", "extr"])
+@pytest.mark.parametrize("case", ["missing", "sizes", "calib_size", "bad_calib", "depth", "segmenter", "extr",
+                                  "length"])
 def test_bad_input_one_line(tmp_path, data, capsys, case):
     _, dirs = data
     d = dirs[0]
@@ -106,6 +107,8 @@ def test_bad_input_one_line(tmp_path, data, capsys, case):
         extra, needles = ["--depth-range-mm", "600", "400"], ("depth_range_mm",)
     elif case == "segmenter":
         extra, needles = ["--segmenter", "magic"], ("--segmenter",)
+    elif case == "length":
+        extra, needles = ["--max-body-length-mm", "-5"], ("max_body_length_mm",)
     elif case == "extr":
         e = tmp_path / "e.json"
         e.write_text(json.dumps({"format": "pestloc.extrinsics/1", "robot_from_camera": [[1, 2], [3, 4]]}))
@@ -188,6 +191,20 @@ def test_locate_continuation_check_is_opt_in(tmp_path, data, monkeypatch):
     assert main(base + ["--continuation-check", "--out", str(tmp_path / "b.json")]) == 0
     n = len(json.loads((tmp_path / "b.json").read_text())["targets"])
     assert n >= 1 and len(asked) >= 1
+
+
+def test_locate_max_body_length_option(tmp_path, data):
+    """--max-body-length-mm below the larvae's length blocks every shot (too_long); 0 turns the limit off."""
+    _, dirs = data
+    d = dirs[0]
+    base = ["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(d / "calib.json"),
+            "--segmenter", "truth"]
+    assert main(base + ["--out", str(tmp_path / "a.json"), "--max-body-length-mm", "0"]) == 0
+    assert main(base + ["--out", str(tmp_path / "b.json"), "--max-body-length-mm", "1"]) == 0
+    a, b = (json.loads((tmp_path / f).read_text())["targets"] for f in ("a.json", "b.json"))
+    located = [t for t in a if t["xyz_mm"] is not None]
+    assert located and all("too_long" not in t["flags"] for t in a)
+    assert all("too_long" in t["flags"] and not t["fire"] for t in b if t["xyz_mm"] is not None)
 
 
 def test_locate_with_a_fitted_nir_acceptance_model(tmp_path, data, capsys):

@@ -99,6 +99,40 @@ def test_refine_keeps_multi_piece_masks_and_drops_big_changes(monkeypatch):
     assert kept.area_px == thin.sum()
 
 
+def test_refined_masks_do_not_take_a_neighbours_pixels(monkeypatch):
+    """Two touching bodies, a net that grows every rim by the band: neither takes the other's input pixels,
+    each keeps its own, and each refined instance remembers its input (`Instance.unrefined`)."""
+    img = np.full((80, 200), 180, np.uint8)
+    a = np.zeros((80, 200), np.uint8)
+    b = np.zeros((80, 200), np.uint8)
+    cv2.line(a, (20, 40), (99, 40), 1, 14)
+    cv2.line(b, (100, 40), (180, 40), 1, 14)
+    a[:, 100:] = 0                                        # end to end, touching along a seam
+    b[:, :100] = 0
+    a, b = a > 0, b > 0
+    img[a | b] = 90
+    inputs = [as_instance(a), as_instance(b)]
+    monkeypatch.setattr(EdgeRefiner, "logits", lambda self, x: np.full(x.shape[1:], 5.0, np.float32))
+    ref = EdgeRefiner()
+    alone = [ref.refine(img, t) for t in inputs]
+    grown = [np.zeros_like(a) for _ in alone]
+    for g, t in zip(grown, alone):
+        x, y = t.offset_xy
+        h, w = t.mask.shape
+        g[y:y + h, x:x + w] = t.mask
+    assert (grown[0] & b).any() and (grown[1] & a).any()  # one at a time, each grows into the other
+    out = ref(img, inputs)
+    full = [np.zeros_like(a) for _ in out]
+    for f, t in zip(full, out):
+        x, y = t.offset_xy
+        h, w = t.mask.shape
+        f[y:y + h, x:x + w] = t.mask
+    assert not (full[0] & b).any() and not (full[1] & a).any()
+    assert (full[0] & a).sum() == a.sum() and (full[1] & b).sum() == b.sum()
+    assert full[0].sum() > a.sum() and full[1].sum() > b.sum()  # still grown where nobody else is
+    assert out[0].unrefined is inputs[0] and out[1].unrefined is inputs[1]
+
+
 def test_logits_see_the_training_padding_at_the_image_edge():
     """A window cut by the image's edge gets the padding the net was trained on (leaf: 0, mask -1)."""
     img, truth = body_image(body=((0, 60), (120, 60)), width=12)      # runs off the left edge

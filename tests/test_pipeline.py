@@ -155,6 +155,27 @@ def test_workspace_and_depth_flags(scenes):
     assert located and all("outside_workspace" in t.flags and not t.fire for t in located)
 
 
+def test_a_body_longer_than_a_larva_is_not_fired_at(scenes):
+    """`max_body_length_mm`: longer bodies (two larvae under one mask) get `too_long` and `occluded`."""
+    s = scenes[0]
+    rig = StereoRig.from_calibration(s.calib)
+    insts = instances_from_labels(s.left_instances)
+    plain = Locator(rig, segmenter="nir").locate(s.left, s.right, instances=insts)
+    located = [t for t in plain.targets if t.xyz_mm is not None]
+    assert located and all("too_long" not in t.flags for t in plain.targets)   # generator bodies: 15-35 mm
+    assert all(t.body_length_mm < 40.0 for t in located)
+    cap = min(t.body_length_mm for t in located) - 0.5
+    short = Locator(rig, segmenter="nir", config=LocatorConfig(max_body_length_mm=cap))
+    det = short.locate(s.left, s.right, instances=insts)
+    capped = [t for t in det.targets if t.xyz_mm is not None]
+    assert len(capped) == len(located)
+    assert all("too_long" in t.flags and t.flags.count("occluded") == 1 and not t.fire for t in capped)
+    off = Locator(rig, segmenter="nir", config=LocatorConfig(max_body_length_mm=None))
+    assert [t.fire for t in off.locate(s.left, s.right, instances=insts).targets] == [t.fire for t in plain.targets]
+    with pytest.raises(ValueError, match="max_body_length_mm"):
+        LocatorConfig(max_body_length_mm=0)
+
+
 def test_robot_frame(scenes):
     s = scenes[1]
     M = np.eye(4)
@@ -221,6 +242,32 @@ def test_cut_end_flags_a_body_cut_straight():
     m[:, 150:] = False
     assert loc._cut_end(m, strike_point(m))
     assert "occluded" in BLOCKING_FLAGS
+
+
+def test_cut_end_is_also_tested_on_the_mask_before_the_edge_refiner():
+    """A refined mask whose cut end was rounded off by the refiner: `cut_end_on` says which mask is tested."""
+    import cv2
+    from pestloc.strike import strike_point
+    from pestloc.types import Instance
+    rig = StereoRig.from_calibration(default_calibration(rng=0))
+    whole = np.zeros((60, 200), np.uint8)
+    cv2.line(whole, (30, 30), (170, 30), 1, 12)
+    whole = whole.astype(bool)
+    cut = whole.copy()
+    cut[:, 150:] = False                                 # the segmenter's mask: cut straight
+    rounded = np.zeros((60, 200), np.uint8)
+    cv2.line(rounded, (30, 30), (144, 30), 1, 12)        # what a refiner trained on whole larvae makes of it
+    refined = Instance(rounded.astype(bool), (100, 200), unrefined=Instance(cut, (100, 200)))
+    sp = strike_point(refined.mask)
+    H, W = rig.image_size_wh[1], rig.image_size_wh[0]
+    assert not Locator(rig, segmenter="nir")._cut_end(refined.mask, sp)
+    for on, flagged in (("unrefined", True), ("both", True), ("refined", False)):
+        loc = Locator(rig, segmenter="nir", config=LocatorConfig(cut_end_on=on))
+        assert loc._has_cut_end(refined, sp, H, W) is flagged, on
+    plain = Instance(rounded.astype(bool), (100, 200))   # no refiner ran: only its own mask counts
+    assert not Locator(rig, segmenter="nir")._has_cut_end(plain, sp, H, W)
+    with pytest.raises(ValueError, match="cut_end_on"):
+        LocatorConfig(cut_end_on="raw")
 
 
 def test_cut_end_flags_an_oblique_cut():

@@ -74,6 +74,8 @@ class LocatorConfig:
     min_matched_fraction: float = 0.65      # fewer matched path samples than this share: low_match
     cut_end_ratio: float = 0.95             # an end this wide (share of the width) 0.15 widths in: occluded
     cut_edge_span: float = 0.7              # an end closed by a straight edge this long across the body: occluded
+    cut_end_on: str = "both"                # which mask's ends `_cut_end` tests where the edge refiner ran:
+                                            # "unrefined" (the segmenter's), "refined", or "both"
     max_profile_rms_px: float = 0.7         # profile residuals above this RMS (not a body on a leaf): low_match
     max_refine_shift: float = 0.35          # 3D midpoint farther than this many body widths from the 2D one: keep 2D
     min_window_px: int = 15
@@ -92,6 +94,9 @@ class LocatorConfig:
     depth_correction: str = "radius"        # "radius" | "none"
     hole_check: bool = True
     continuation_check: bool = False        # flag `occluded` where the body goes on past its mask's end
+    max_body_length_mm: float | None = 40.0  # a longer body is flagged `too_long` and `occluded` (two larvae
+                                            # under one mask); P. rapae's last instar is about 30 mm long,
+                                            # the generator draws 15-35 mm; None: no limit
     continuation_range: tuple[float, float] = (0.6, 2.0)   # end_checks.body_goes_on's score range
     centroid_search: bool = False           # segment the right image too; search near each pair's centroid disparity
     centroid_margin_px: float = 12.0        # half-width of that search (px of disparity)
@@ -105,6 +110,10 @@ class LocatorConfig:
     depth_model_sigma: float = 0.2          # 1-sigma of the surface-depth model, in body radii
 
     def __post_init__(self) -> None:
+        if self.cut_end_on not in ("unrefined", "refined", "both"):
+            raise ValueError(f"`cut_end_on` must be 'unrefined', 'refined' or 'both', got {self.cut_end_on!r}")
+        if self.max_body_length_mm is not None and not self.max_body_length_mm > 0:
+            raise ValueError(f"`max_body_length_mm` must be > 0 or None, got {self.max_body_length_mm}")
         z0, z1 = self.depth_range_mm
         if not (0 < z0 < z1):
             raise ValueError(f"`depth_range_mm` must satisfy 0 < min < max, got {self.depth_range_mm}")
@@ -256,17 +265,14 @@ class Locator:
                 tgt.centroid_disparity_px = float(d_c)
             t = time.perf_counter()
             x0, y0 = inst.offset_xy
-            h, w = inst.mask.shape
-            border = bool(inst.mask[0].any() and y0 == 0 or inst.mask[-1].any() and y0 + h >= H
-                          or inst.mask[:, 0].any() and x0 == 0 or inst.mask[:, -1].any() and x0 + w >= W)
-            sp = strike_point(inst.mask, config=cfg.strike, touches_border=border)
+            sp = strike_point(inst.mask, config=cfg.strike, touches_border=_touches_border(inst, H, W))
             timings["strike"] += _ms(t)
             tgt.flags.extend(sp.flags)
             if sh is not None:             # the mask shares pixels with another target's (crossing larvae
                 tgt.flags.append("overlapping")  # split by `nir`, or overlapping masks of any segmenter)
             if "fragmented" in sp.flags:  # the mask is cut: the visible piece's middle is not the larva's
                 tgt.flags.append("occluded")
-            elif self._cut_end(inst.mask, sp):
+            elif self._has_cut_end(inst, sp, H, W):
                 tgt.flags.append("occluded")
             elif cfg.continuation_check:
                 t = time.perf_counter()
@@ -363,6 +369,27 @@ class Locator:
             if np.isfinite(spans).any() and np.nanmax(spans) >= cfg.cut_edge_span:
                 return True
         return False
+
+    def _has_cut_end(self, inst: Instance, sp, H: int, W: int) -> bool:
+        """`_cut_end` on the mask and, where the edge refiner ran, on the mask the segmenter gave (`cut_end_on`).
+
+        The refiner (trained on whole larvae, whose ends are round) rounds a
+        cut end too, which hides the evidence `_cut_end` looks for: on the
+        held-out seeds 1400-1509 (session 23) two of the five larvae whose
+        refined masks put the strike point more than 1 mm off had been
+        flagged on their unrefined masks (one cut short, one grown into a
+        cast shadow) and were no longer. "both" (the default, chosen by a
+        rule written before the run on the fresh seeds 1600-1709,
+        docs/maskrcnn.md) flags what either mask's ends show; the unrefined
+        mask is thinned again for it.
+        """
+        raw, on = inst.unrefined, self.config.cut_end_on
+        if raw is None or on == "refined":
+            return self._cut_end(inst.mask, sp)
+        if on == "both" and self._cut_end(inst.mask, sp):
+            return True
+        sp_raw = strike_point(raw.mask, config=self.config.strike, touches_border=_touches_border(raw, H, W))
+        return self._cut_end(raw.mask, sp_raw)
 
     def _goes_on(self, grey, inst, sp) -> bool:
         """The image shows the body going on past an end of its mask (:func:`pestloc.end_checks.body_goes_on`).
@@ -532,6 +559,11 @@ class Locator:
         x0, x1, y0, y1 = self.workspace_mm
         if not (x0 <= X[0] <= x1 and y0 <= X[1] <= y1):
             tgt.flags.append("outside_workspace")
+        if (cfg.max_body_length_mm is not None and tgt.body_length_mm is not None
+                and tgt.body_length_mm > cfg.max_body_length_mm):
+            tgt.flags.append("too_long")           # longer than a larva: most likely two bodies under one mask,
+            if "occluded" not in tgt.flags:        # whose middle is neither's
+                tgt.flags.append("occluded")
         tgt.fire = fire_decision(tgt, cfg)
         timings["triangulate"] += _ms(t)
 
@@ -1001,6 +1033,14 @@ def _shared_pixels(instances: list[Instance]) -> list[NDArray[np.bool_] | None]:
     return out
 
 
+def _touches_border(inst: Instance, H: int, W: int) -> bool:
+    """The mask reaches the image's edge."""
+    x0, y0 = inst.offset_xy
+    h, w = inst.mask.shape
+    return bool(inst.mask[0].any() and y0 == 0 or inst.mask[-1].any() and y0 + h >= H
+                or inst.mask[:, 0].any() and x0 == 0 or inst.mask[:, -1].any() and x0 + w >= W)
+
+
 def _clip_instance(inst: Instance, H: int, W: int) -> Instance | None:
     """The instance cut to the image (None when nothing of it is inside)."""
     x0, y0 = inst.offset_xy
@@ -1011,7 +1051,7 @@ def _clip_instance(inst: Instance, H: int, W: int) -> Instance | None:
     if xa >= xb or ya >= yb:
         return None
     m = inst.mask[ya - y0:yb - y0, xa - x0:xb - x0]
-    return Instance(m, (xa, ya), inst.score, inst.label) if m.any() else None
+    return Instance(m, (xa, ya), inst.score, inst.label, unrefined=inst.unrefined) if m.any() else None
 
 
 def _ms(t0: float) -> float:

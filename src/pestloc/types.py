@@ -113,12 +113,17 @@ class Instance:
         Segmenter confidence in [0, 1].
     label : str
         Class name.
+    unrefined : Instance, optional
+        The instance as the segmenter gave it before a rim refinement
+        (`segmentation.edge_refiner`), kept so that checks of the mask's
+        shape can also see what the refinement smoothed away.
     """
 
     mask: NDArray[np.bool_]
     offset_xy: tuple[int, int]
     score: float = 1.0
     label: str = "larva"
+    unrefined: "Instance | None" = field(default=None, repr=False, compare=False)
 
     @property
     def bbox_xywh(self) -> tuple[int, int, int, int]:

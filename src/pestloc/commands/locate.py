@@ -23,7 +23,7 @@ def register(app: typer.Typer) -> None:
 
 def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                   centroid_search: bool = False, continuation_check: bool = False, nir_acceptance: str | None = None,
-                  edge_refiner: str | None = None):
+                  edge_refiner: str | None = None, max_body_length_mm: float = 40.0):
     from ..pipeline import Locator, LocatorConfig
     from ..rectification import StereoRig
     from ..segmentation import available
@@ -40,7 +40,8 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
                             workspace_mm=tuple(workspace_mm) if workspace_mm else None,
                             z_tolerance_mm=z_tolerance_mm, centroid_search=centroid_search,
-                            continuation_check=continuation_check)
+                            continuation_check=continuation_check,
+                            max_body_length_mm=max_body_length_mm if max_body_length_mm else None)
     except ValueError as e:
         raise InputError(str(e)) from None
     robot = io.read_extrinsics(extrinsics) if extrinsics else None
@@ -119,10 +120,15 @@ def locate(
         None, "--edge-refiner",
         help="The learned edge refiner of maskrcnn's or nir's masks: a `pestloc train-refiner` .onnx, "
              "'shipped' or 'none' (default: none; docs/maskrcnn.md)."),
+    max_body_length_mm: float = typer.Option(
+        40.0, "--max-body-length-mm",
+        help="Do not fire at a body longer than this (flags too_long, occluded): most likely two larvae under "
+             "one mask. P. rapae's last instar is about 30 mm long; 0: no limit."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
-                                   centroid_search, continuation_check, nir_acceptance, edge_refiner)
+                                   centroid_search, continuation_check, nir_acceptance, edge_refiner,
+                                   max_body_length_mm)
     lp, rp = Path(left), Path(right)
     many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
     if not many:

@@ -179,10 +179,52 @@ class EdgeRefiner:
         new = apply_logits(self.logits(x), band, mask)
         if (new & mask).sum() < self.min_agreement * (new | mask).sum():
             return inst
-        ys, xs = np.nonzero(new)
-        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-        return Instance(new[y0:y1, x0:x1].copy(), (int(X0 + x0), int(Y0 + y0)), inst.score, inst.label)
+        return _cropped(new, (X0, Y0), inst)
 
     def __call__(self, grey: NDArray[np.uint8], instances: list[Instance]) -> list[Instance]:
-        """Every instance refined."""
-        return [self.refine(grey, t) for t in instances]
+        """Every instance refined; none takes a pixel that another one's input mask holds and its own does not.
+
+        Without that rule the masks of two touching larvae could each grow
+        by up to the band into the other's body.
+        """
+        out = [self.refine(grey, t) for t in instances]
+        if len(instances) > 1:
+            out = [_off_others(new, i, instances) if new is not old else new
+                   for i, (new, old) in enumerate(zip(out, instances))]
+        return out
+
+
+def _cropped(mask: NDArray[np.bool_], offset_xy, source: Instance) -> Instance:
+    """`mask` (placed at `offset_xy`) cut to its box, as the refinement of `source`."""
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    return Instance(mask[y0:y1, x0:x1].copy(), (int(offset_xy[0] + x0), int(offset_xy[1] + y0)),
+                    source.score, source.label, unrefined=source)
+
+
+def _off_others(new: Instance, i: int, inputs: list[Instance]) -> Instance:
+    """`new` (the refinement of ``inputs[i]``) without the pixels it gained from the other inputs' masks."""
+    X0, Y0 = new.offset_xy
+    h, w = new.mask.shape
+    taken = np.zeros((h, w), bool)
+    for j, other in enumerate(inputs):
+        if j == i:
+            continue
+        ox, oy = other.offset_xy
+        oh, ow = other.mask.shape
+        xa, ya, xb, yb = max(X0, ox), max(Y0, oy), min(X0 + w, ox + ow), min(Y0 + h, oy + oh)
+        if xa < xb and ya < yb:
+            taken[ya - Y0:yb - Y0, xa - X0:xb - X0] |= other.mask[ya - oy:yb - oy, xa - ox:xb - ox]
+    if not (taken & new.mask).any():
+        return new
+    own = inputs[i]
+    mine = np.zeros((h, w), bool)
+    ix, iy = own.offset_xy
+    ih, iw = own.mask.shape
+    xa, ya, xb, yb = max(X0, ix), max(Y0, iy), min(X0 + w, ix + iw), min(Y0 + h, iy + ih)
+    if xa < xb and ya < yb:
+        mine[ya - Y0:yb - Y0, xa - X0:xb - X0] = own.mask[ya - iy:yb - iy, xa - ix:xb - ix]
+    keep = new.mask & ~(taken & ~mine)
+    if not keep.any():
+        return own
+    return _cropped(keep, (X0, Y0), own)
