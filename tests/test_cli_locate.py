@@ -201,6 +201,11 @@ def test_locate_max_body_length_option(tmp_path, data):
             "--segmenter", "truth"]
     assert main(base + ["--out", str(tmp_path / "a.json"), "--max-body-length-mm", "0"]) == 0
     assert main(base + ["--out", str(tmp_path / "b.json"), "--max-body-length-mm", "1"]) == 0
+    from pestloc.commands.locate import build_locator
+    for value, expected in ((0.0, None), (40.0, 40.0), (55.5, 55.5)):
+        loc, _ = build_locator(d / "calib.json", "nir", (400.0, 600.0), None, 2.0, None,
+                               max_body_length_mm=value)
+        assert loc.config.max_body_length_mm == expected
     a, b = (json.loads((tmp_path / f).read_text())["targets"] for f in ("a.json", "b.json"))
     located = [t for t in a if t["xyz_mm"] is not None]
     assert located and all("too_long" not in t["flags"] for t in a)

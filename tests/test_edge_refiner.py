@@ -133,6 +133,37 @@ def test_refined_masks_do_not_take_a_neighbours_pixels(monkeypatch):
     assert out[0].unrefined is inputs[0] and out[1].unrefined is inputs[1]
 
 
+def test_refined_masks_neither_share_gained_pixels_nor_come_apart(monkeypatch):
+    """Two bodies 3 px apart both grow into the gap: neither keeps it. A 1 px strip of a neighbour's mask
+    2 px off a body would cut the grown rim off in a sliver: the piece on the body is kept, whole."""
+    def place(insts, shape):
+        out = []
+        for t in insts:
+            f = np.zeros(shape, bool)
+            x, y = t.offset_xy
+            h, w = t.mask.shape
+            f[y:y + h, x:x + w] = t.mask
+            out.append(f)
+        return out
+
+    monkeypatch.setattr(EdgeRefiner, "logits", lambda self, x: np.full(x.shape[1:], 5.0, np.float32))
+    ref = EdgeRefiner()
+    img = np.full((90, 200), 180, np.uint8)
+    a = np.zeros(img.shape, bool)
+    b = np.zeros(img.shape, bool)
+    a[30:44, 20:180] = True
+    b[47:61, 20:180] = True                               # a 3 px gap between them
+    img[a | b] = 90
+    fa, fb = place(ref(img, [as_instance(a), as_instance(b)]), img.shape)
+    assert not (fa & fb).any()
+    assert fa.sum() > a.sum() and fb.sum() > b.sum()       # grown on their free sides
+    strip = np.zeros(img.shape, bool)
+    strip[27, 10:190] = True                              # 2 px off a's top edge (row 30)
+    fa, _ = place(ref(img, [as_instance(a), as_instance(strip)]), img.shape)
+    assert not (fa & strip).any() and (fa & a).sum() == a.sum()
+    assert cv2.connectedComponents(fa.astype(np.uint8), connectivity=8)[0] == 2   # one piece
+
+
 def test_logits_see_the_training_padding_at_the_image_edge():
     """A window cut by the image's edge gets the padding the net was trained on (leaf: 0, mask -1)."""
     img, truth = body_image(body=((0, 60), (120, 60)), width=12)      # runs off the left edge

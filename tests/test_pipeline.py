@@ -176,6 +176,35 @@ def test_a_body_longer_than_a_larva_is_not_fired_at(scenes):
         LocatorConfig(max_body_length_mm=0)
 
 
+def test_two_larvae_joined_under_one_mask_are_too_long(scenes):
+    """Two true masks joined by a bridge into one body longer than 40 mm: `too_long`, not fired at."""
+    import cv2
+    for s in scenes:
+        larvae = [g for g in s.gt["larvae"] if g["visible_px"] > 0]
+        if len(larvae) < 2:
+            continue
+        a, b = larvae[0], larvae[1]
+        ma, mb = s.left_instances == a["id"], s.left_instances == b["id"]
+        pa, pb = np.argwhere(ma)[:, ::-1], np.argwhere(mb)[:, ::-1]    # (x, y)
+        ia = np.linspace(0, len(pa) - 1, 200).astype(int)
+        ib = np.linspace(0, len(pb) - 1, 200).astype(int)
+        dist = np.linalg.norm(pa[ia][:, None] - pb[ib][None], axis=2)
+        k, j = np.unravel_index(np.argmin(dist), dist.shape)             # nearly the closest pixels
+        m = (ma | mb).astype(np.uint8)
+        cv2.line(m, tuple(int(v) for v in pa[ia[k]]), tuple(int(v) for v in pb[ib[j]]), 1,
+                 int(round(min(a["body_width_px"], b["body_width_px"]))))
+        joined = Instance.from_full_mask(m.astype(bool))
+        rig = StereoRig.from_calibration(s.calib)
+        det = Locator(rig, segmenter="nir", config=LocatorConfig(hole_check=False)).locate(
+            s.left, s.right, instances=[joined])
+        t = det.targets[0]
+        if t.xyz_mm is None or t.body_length_mm is None or t.body_length_mm <= 40.0:
+            continue
+        assert "too_long" in t.flags and "occluded" in t.flags and not t.fire
+        return
+    pytest.fail("no joined pair longer than 40 mm was located in the fixture's scenes")
+
+
 def test_robot_frame(scenes):
     s = scenes[1]
     M = np.eye(4)
@@ -268,6 +297,36 @@ def test_cut_end_is_also_tested_on_the_mask_before_the_edge_refiner():
     assert not Locator(rig, segmenter="nir")._has_cut_end(plain, sp, H, W)
     with pytest.raises(ValueError, match="cut_end_on"):
         LocatorConfig(cut_end_on="raw")
+
+
+def test_locate_tests_the_cut_end_on_the_mask_the_cut_end_on_setting_names(scenes):
+    """Through `locate`: a larva whose mask before refining is cut straight (and after it whole), and the
+    other way round; which of the two masks' ends count is `cut_end_on`'s choice."""
+    from pestloc.types import Instance
+    s = scenes[0]
+    rig = StereoRig.from_calibration(s.calib)
+    gid = next(g["id"] for g in s.gt["larvae"] if not g["flags"])
+    whole = Instance.from_full_mask(s.left_instances == gid)
+    ys, xs = np.nonzero(whole.mask)
+    pts = np.column_stack([xs, ys]).astype(float)
+    axis = np.linalg.svd(pts - pts.mean(axis=0))[2][0]
+    t = (pts - pts.mean(axis=0)) @ axis
+    cut_mask = whole.mask.copy()
+    cut_mask[ys[t > 0.5 * t.max()], xs[t > 0.5 * t.max()]] = False   # cut straight across, a quarter off
+    cut = Instance(cut_mask, whole.offset_xy)
+
+    def flags(inst, on):
+        det = Locator(rig, segmenter="nir", config=LocatorConfig(cut_end_on=on)).locate(
+            s.left, s.right, instances=[inst])
+        return det.targets[0].flags
+
+    assert "occluded" not in flags(whole, "both") and "occluded" in flags(cut, "both")
+    refined_whole = Instance(whole.mask, whole.offset_xy, unrefined=cut)      # the refiner rounded the cut off
+    assert "occluded" in flags(refined_whole, "both") and "occluded" in flags(refined_whole, "unrefined")
+    assert "occluded" not in flags(refined_whole, "refined")
+    refined_cut = Instance(cut.mask, cut.offset_xy, unrefined=whole)          # the refiner cut a whole mask
+    assert "occluded" in flags(refined_cut, "both") and "occluded" in flags(refined_cut, "refined")
+    assert "occluded" not in flags(refined_cut, "unrefined")
 
 
 def test_cut_end_flags_an_oblique_cut():

@@ -270,15 +270,14 @@ class Locator:
             tgt.flags.extend(sp.flags)
             if sh is not None:             # the mask shares pixels with another target's (crossing larvae
                 tgt.flags.append("overlapping")  # split by `nir`, or overlapping masks of any segmenter)
+            t = time.perf_counter()
             if "fragmented" in sp.flags:  # the mask is cut: the visible piece's middle is not the larva's
                 tgt.flags.append("occluded")
             elif self._has_cut_end(inst, sp, H, W):
                 tgt.flags.append("occluded")
-            elif cfg.continuation_check:
-                t = time.perf_counter()
-                if self._goes_on(grey_l, inst, sp):
-                    tgt.flags.append("occluded")   # the mask stops in the middle of the body
-                timings["strike"] += _ms(t)
+            elif cfg.continuation_check and self._goes_on(grey_l, inst, sp):
+                tgt.flags.append("occluded")       # the mask stops in the middle of the body
+            timings["strike"] += _ms(t)
             if not np.all(np.isfinite(sp.point_xy)):
                 tgt.flags.append("no_strike_point")
                 targets.append(tgt)
@@ -1042,16 +1041,20 @@ def _touches_border(inst: Instance, H: int, W: int) -> bool:
 
 
 def _clip_instance(inst: Instance, H: int, W: int) -> Instance | None:
-    """The instance cut to the image (None when nothing of it is inside)."""
+    """The instance cut to the image (None when nothing of it is inside); its `unrefined` cut too."""
+    raw = None if inst.unrefined is None else _clip_instance(inst.unrefined, H, W)
     x0, y0 = inst.offset_xy
     h, w = inst.mask.shape
     if x0 >= 0 and y0 >= 0 and x0 + w <= W and y0 + h <= H:
-        return inst if inst.mask.any() else None
+        if not inst.mask.any():
+            return None
+        return inst if raw is inst.unrefined else Instance(inst.mask, inst.offset_xy, inst.score, inst.label,
+                                                           unrefined=raw)
     xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
     if xa >= xb or ya >= yb:
         return None
     m = inst.mask[ya - y0:yb - y0, xa - x0:xb - x0]
-    return Instance(m, (xa, ya), inst.score, inst.label, unrefined=inst.unrefined) if m.any() else None
+    return Instance(m, (xa, ya), inst.score, inst.label, unrefined=raw) if m.any() else None
 
 
 def _ms(t0: float) -> float:

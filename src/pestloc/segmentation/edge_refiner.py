@@ -182,15 +182,20 @@ class EdgeRefiner:
         return _cropped(new, (X0, Y0), inst)
 
     def __call__(self, grey: NDArray[np.uint8], instances: list[Instance]) -> list[Instance]:
-        """Every instance refined; none takes a pixel that another one's input mask holds and its own does not.
+        """Every instance refined; no refined mask takes a pixel that it did not hold and another one holds.
 
-        Without that rule the masks of two touching larvae could each grow
-        by up to the band into the other's body.
+        A pixel gained by refinement is dropped when it lies in another
+        instance's input mask or was gained by another refinement too:
+        otherwise the masks of two touching larvae could each grow by up to
+        the band into the other's body, and the shared pixels would flag
+        both `overlapping`. A refined mask that this leaves in several pieces
+        keeps the one overlapping its input most.
         """
         out = [self.refine(grey, t) for t in instances]
         if len(instances) > 1:
-            out = [_off_others(new, i, instances) if new is not old else new
-                   for i, (new, old) in enumerate(zip(out, instances))]
+            refined = [i for i, (new, old) in enumerate(zip(out, instances)) if new is not old]
+            out = [_off_others(out[i], i, instances, [out[j] for j in refined if j != i]) if i in refined
+                   else out[i] for i in range(len(out))]
         return out
 
 
@@ -202,29 +207,34 @@ def _cropped(mask: NDArray[np.bool_], offset_xy, source: Instance) -> Instance:
                     source.score, source.label, unrefined=source)
 
 
-def _off_others(new: Instance, i: int, inputs: list[Instance]) -> Instance:
-    """`new` (the refinement of ``inputs[i]``) without the pixels it gained from the other inputs' masks."""
+def _placed(inst: Instance, x0: int, y0: int, h: int, w: int) -> NDArray[np.bool_]:
+    """`inst`'s mask in the window ``(x0, y0, w, h)`` (False outside it)."""
+    out = np.zeros((h, w), bool)
+    ix, iy = inst.offset_xy
+    ih, iw = inst.mask.shape
+    xa, ya, xb, yb = max(x0, ix), max(y0, iy), min(x0 + w, ix + iw), min(y0 + h, iy + ih)
+    if xa < xb and ya < yb:
+        out[ya - y0:yb - y0, xa - x0:xb - x0] = inst.mask[ya - iy:yb - iy, xa - ix:xb - ix]
+    return out
+
+
+def _off_others(new: Instance, i: int, inputs: list[Instance], refined: list[Instance]) -> Instance:
+    """`new` (the refinement of ``inputs[i]``) without the pixels it gained inside the other inputs' masks
+    or the other `refined` masks; of several pieces, the one overlapping ``inputs[i]`` most."""
     X0, Y0 = new.offset_xy
     h, w = new.mask.shape
     taken = np.zeros((h, w), bool)
-    for j, other in enumerate(inputs):
-        if j == i:
-            continue
-        ox, oy = other.offset_xy
-        oh, ow = other.mask.shape
-        xa, ya, xb, yb = max(X0, ox), max(Y0, oy), min(X0 + w, ox + ow), min(Y0 + h, oy + oh)
-        if xa < xb and ya < yb:
-            taken[ya - Y0:yb - Y0, xa - X0:xb - X0] |= other.mask[ya - oy:yb - oy, xa - ox:xb - ox]
+    for other in [t for j, t in enumerate(inputs) if j != i] + list(refined):
+        taken |= _placed(other, X0, Y0, h, w)
     if not (taken & new.mask).any():
         return new
     own = inputs[i]
-    mine = np.zeros((h, w), bool)
-    ix, iy = own.offset_xy
-    ih, iw = own.mask.shape
-    xa, ya, xb, yb = max(X0, ix), max(Y0, iy), min(X0 + w, ix + iw), min(Y0 + h, iy + ih)
-    if xa < xb and ya < yb:
-        mine[ya - Y0:yb - Y0, xa - X0:xb - X0] = own.mask[ya - iy:yb - iy, xa - ix:xb - ix]
+    mine = _placed(own, X0, Y0, h, w)
     keep = new.mask & ~(taken & ~mine)
     if not keep.any():
         return own
+    n, lab = cv2.connectedComponents(keep.view(np.uint8), connectivity=8)
+    if n > 2:
+        best = 1 + int(np.argmax(np.bincount(lab[mine], minlength=n)[1:]))
+        keep = lab == best
     return _cropped(keep, (X0, Y0), own)
