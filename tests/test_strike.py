@@ -435,6 +435,7 @@ def test_fragmented_uses_largest_component():
 @given(seed=st.integers(0, 10_000), h=st.integers(3, 50), w=st.integers(3, 70),
        sigma=st.floats(1.0, 4.0), fill=st.floats(0.05, 0.6))
 @example(seed=287, h=3, w=56, sigma=2.0, fill=0.34375)   # midpoint on the edge of a one-pixel gap
+@example(seed=2147, h=19, w=19, sigma=1.0, fill=0.25)   # a ragged ring: every chord missed the mask
 def test_random_blobs_never_crash(seed, h, w, sigma, fill):
     from scipy import ndimage
     rng = np.random.default_rng(seed)

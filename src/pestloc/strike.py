@@ -662,6 +662,8 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
             point = point + offset * n_mid
     else:
         width = _small_width(sample, pm, point, width0)
+    if not (np.isfinite(width) and width > 0):
+        width = width0                  # every chord missed the mask (a ragged ring): the inscribed width
     if rule == "skeleton_midpoint" and not _on_mask(pm_in, point):
         # Only on ragged bodies about a pixel wide (smoothing) or at a filled pin-hole can
         # the point miss the mask: take the nearest skeleton pixel on the mask as given.
