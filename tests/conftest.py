@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Property tests draw the same examples on every run (CI must not fail on an example drawn by chance);
+# `HYPOTHESIS_PROFILE=explore` draws new ones, to look for bugs (a failure found so is kept as an @example).
+settings.register_profile("ci", derandomize=True, database=None)
+settings.register_profile("explore", max_examples=300)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 from pestloc.rectification import StereoRig
 from pestloc.types import StereoCalibration
