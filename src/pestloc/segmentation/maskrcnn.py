@@ -32,6 +32,7 @@ from ..io import open_onnx
 from ..learn.crops import CropLayout, ProposalConfig, layout_crops, merge_crops, propose
 from ..types import Instance
 from ..strike import strike_point
+from .ends import darkness_window, end_corridor
 from .shadow import trim_cast_shadow
 from .base import ScaleHint
 
@@ -336,20 +337,7 @@ class MaskRcnnSegmenter:
         path = sp.path_xy
         if path is None or len(path) < 3 or not np.isfinite(sp.body_width_px):
             return big
-        r = 0.5 * float(sp.body_width_px)
-        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-        yy, xx = np.mgrid[0:big.shape[0], 0:big.shape[1]]
-        ok = big.copy()
-        for e, s_in in ((0, min(2 * r, cum[-1])), (len(path) - 1, max(cum[-1] - 2 * r, 0.0))):
-            q = np.array([np.interp(s_in, cum, path[:, 0]), np.interp(s_in, cum, path[:, 1])])
-            u = path[e] - q
-            n = float(np.hypot(*u))
-            if n == 0:
-                continue
-            u /= n
-            along = (xx - path[e][0]) * u[0] + (yy - path[e][1]) * u[1]
-            across = np.abs((xx - path[e][0]) * u[1] - (yy - path[e][1]) * u[0])
-            ok |= (along >= -r) & (along <= reach + r) & (across <= r + 1.5)
+        ok = big | end_corridor(big.shape, path, 0.5 * float(sp.body_width_px), reach)
         grown = new & ok
         n_lab, lab = cv2.connectedComponents(grown.view(np.uint8), connectivity=8)
         hits = np.bincount(lab[big], minlength=n_lab)
@@ -546,31 +534,5 @@ def body_texture(grey: NDArray[np.uint8], d: dict) -> float:
 
 
 def _darkness_window(grey: NDArray[np.uint8], d: dict, pad: int, ring_px: int, *, min_body_px: int):
-    """A detection's mask in a window `pad` px around it, and the image's relative darkness there.
-
-    The leaf level is the 75th percentile of the smoothed image in a ring
-    up to `ring_px` around the mask; the body's level the 75th percentile
-    of the darkness inside it. Returns ``((X0, Y0), mask, darkness, level)``
-    in window coordinates, or None when the ring or the mask is too small
-    (< 10 and `min_body_px` pixels), the leaf is black or the body no darker.
-    """
-    m = d["mask"]
-    ox, oy = d["offset"]
-    H, W = grey.shape
-    X0, Y0 = max(ox - pad, 0), max(oy - pad, 0)
-    X1, Y1 = min(ox + m.shape[1] + pad, W), min(oy + m.shape[0] + pad, H)
-    s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), 1.0).astype(np.float32)
-    big = np.zeros(s.shape, bool)
-    big[oy - Y0:oy - Y0 + m.shape[0], ox - X0:ox - X0 + m.shape[1]] = m
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px + 1, 2 * ring_px + 1))
-    outside = (cv2.dilate(big.view(np.uint8), disc) > 0) & ~big
-    if outside.sum() < 10 or big.sum() < min_body_px:
-        return None
-    leaf = float(np.percentile(s[outside], 75))
-    if leaf <= 1:
-        return None
-    dark = (leaf - s) / leaf
-    level = float(np.percentile(dark[big], 75))
-    if level <= 0.05:
-        return None
-    return (X0, Y0), big, dark, level
+    """`ends.darkness_window` of a detection dict (its ``mask`` and ``offset``)."""
+    return darkness_window(grey, d["mask"], d["offset"], pad, ring_px, min_body_px=min_body_px)

@@ -75,6 +75,7 @@ from ..types import Instance
 from .acceptance import AcceptanceModel
 from .bands import band_features
 from .base import ScaleHint, instances_from_labels, to_grey
+from .ends import grow_cut_ends
 from .crossing import CrossingConfig, split_crossing
 from .shadow import ShadowTrimConfig, trim_cast_shadow
 
@@ -140,6 +141,12 @@ class NirConfig:
     split_refine_ratio: float = 1.0       # a split seed is refined with at least this share of its threshold
     max_width_cv: float = 0.2             # width variation along the ridge of the mask (larvae <= 0.16 on the tuning seeds)
     min_edge_sharpness: float = 0.19      # boundary gradient / contrast (shadows are soft)
+    grow_ends: bool = True                # accepted masks grow on past an end where the body goes on
+                                          # (`ends.grow_cut_ends`; session 23): masks cut short where the
+                                          # light or the background changes along the body
+    grow_reach: float = 1.5               # ... by at most this many body widths
+    grow_fraction: float = 0.5            # ... over pixels darker than this share of the body's level
+    grow_gate: float = 0.6                # ... past an end whose continuation score is at least this
     shadow_trim: ShadowTrimConfig | None = field(default_factory=ShadowTrimConfig)  # accepted masks lose
                                           # the larva's cast shadow (segmentation/shadow.py); None: off
     acceptance: AcceptanceModel | None = field(default_factory=lambda: _shipped_acceptance())
@@ -189,6 +196,9 @@ class NirConfig:
                 raise ValueError(f"the acceptance model was fitted on the candidates of {dict(self.acceptance.candidates)}, "
                                  f"this config makes {mine}: use `NirConfig.with_acceptance(model)` "
                                  "(or `acceptance=None` for the hand-set thresholds)")
+        if not (self.grow_reach > 0 and 0 < self.grow_fraction < 1 and self.grow_gate > 0):
+            raise ValueError("need `grow_reach` > 0, 0 < `grow_fraction` < 1 and `grow_gate` > 0, got "
+                             f"{self.grow_reach}, {self.grow_fraction}, {self.grow_gate}")
         if self.shadow_trim is not None and not isinstance(self.shadow_trim, ShadowTrimConfig):
             raise TypeError(f"`shadow_trim` must be a ShadowTrimConfig or None, got {type(self.shadow_trim).__name__}")
         if not (self.split_step > 1 and self.split_steps >= 0 and 0 < self.touch_width_ratio <= 1):
@@ -261,6 +271,10 @@ class NirSegmenter:
         """Larva instances of one ``(H, W)`` grey (or BGR) uint8 image, as mask crops."""
         grey = check_image(image)           # once: `_segment` takes a grey frame as it is
         out = self._segment(grey)
+        cfg = self.config
+        if cfg.grow_ends and not self.keep_all:   # ends cut short grown back (`config.grow_ends`)
+            out = [grow_cut_ends(grey, t, reach=cfg.grow_reach, fraction=cfg.grow_fraction, gate=cfg.grow_gate)
+                   for t in out]
         if self._edge is not None:          # the rims re-decided (`config.edge_refiner`)
             out = self._edge(grey, out)
         return out
