@@ -49,6 +49,33 @@ def test_a_mask_cut_short_grows_back_along_the_body():
     out = _full(grow_cut_ends(img, _instance(cut)), body.shape)
     assert _iou(cut, body) < 0.8 and _iou(out, body) > 0.9
     assert (out & ~body).sum() < 0.05 * body.sum()               # grown along the body, not beside it
+    assert (out & cut).sum() == cut.sum()                        # only grown pixels are ever cut back
+
+
+def test_growth_stays_in_the_corridor_past_the_end():
+    img, body = _scene()
+    patch = np.zeros(body.shape, bool)
+    patch[60:88, 120:175] = True                                 # dark ground beside the lost end
+    img[patch & ~body] = 40
+    cut = body & (np.arange(body.shape[1])[None, :] < 125)
+    out = _full(grow_cut_ends(img, _instance(cut)), body.shape)
+    assert _iou(out, body) > 0.85
+    assert not (out & patch & ~body).any()
+
+
+def test_two_larvae_end_to_end_do_not_grow_into_each_other():
+    img = np.full((200, 240), 150.0)
+    a = _capsule(img.shape, (30, 100), (100, 100), 16)
+    b = _capsule(img.shape, (116, 100), (200, 100), 16)          # the tips touch
+    a[:, 108:] = False
+    b[:, :108] = False
+    img[a | b] = 60
+    img = np.clip(cv2.GaussianBlur(img, (0, 0), 1.5), 0, 255).astype(np.uint8)
+    ia, ib = _instance(a), _instance(b)
+    alone = _full(grow_cut_ends(img, ia), a.shape)
+    assert (alone & ~a).sum() > 20                               # each tip reads as "the body goes on"
+    assert grow_cut_ends(img, ia, others=[ib]) is ia
+    assert grow_cut_ends(img, ib, others=[ia]) is ib
 
 
 def test_a_mask_cut_at_a_shadow_edge_grows_into_the_shadowed_end():
@@ -84,7 +111,36 @@ def test_the_corridor_carries_the_axis_on_past_the_chosen_ends():
 
 
 def test_growth_settings_are_checked():
-    with pytest.raises(ValueError, match="grow_fraction"):
+    with pytest.raises(ValueError, match="`grow_fraction` must"):
         NirConfig(grow_fraction=1.5)
-    with pytest.raises(ValueError, match="grow_reach"):
-        NirConfig(grow_reach=0)
+    with pytest.raises(ValueError, match="`grow_reach` must"):
+        NirConfig(grow_reach=float("inf"))
+    with pytest.raises(ValueError, match="`grow_gate` must"):
+        NirConfig(grow_gate=0)
+    with pytest.raises(TypeError, match="grow_ends"):
+        NirConfig(grow_ends="no")
+
+
+def test_the_nir_segmenter_grows_its_masks_only_when_asked(monkeypatch):
+    """`NirConfig.grow_ends` runs `grow_cut_ends` on every accepted mask, with the others as obstacles."""
+    from pestloc.segmentation import nir
+    from pestloc.segmentation.base import ScaleHint
+    from pestloc.synthetic import PRESETS, default_calibration, make_scene
+    cal = default_calibration(rng=0)
+    img = make_scene(PRESETS["default"], calib=cal, roi=(800, 500, 1400, 1000), rng=4000, n_larvae=3,
+                     right=False).left
+    calls = []
+
+    def spy(grey, inst, **kw):
+        calls.append((inst, kw))
+        return inst
+    monkeypatch.setattr(nir, "grow_cut_ends", spy)
+    hint = ScaleHint(cal.left.fx, (400.0, 600.0))
+    out = nir.NirSegmenter(scale=hint).segment(img)
+    assert len(out) >= 2 and len(calls) == len(out)
+    assert all(len(kw["others"]) == len(out) - 1 and all(o is not inst for o in kw["others"])
+               for inst, kw in calls)
+    assert calls[0][1]["reach"] == 1.5 and calls[0][1]["trim"] is not None
+    calls.clear()
+    nir.NirSegmenter(NirConfig(grow_ends=False), scale=hint).segment(img)
+    assert not calls

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from ..end_checks import continuation_scores
 from ..strike import strike_point
 from ..types import Instance
-from .shadow import trim_cast_shadow
+from .shadow import ShadowTrimConfig, trim_cast_shadow
 
 __all__ = ["darkness_window", "end_corridor", "grow_cut_ends"]
 
@@ -86,19 +86,24 @@ def end_corridor(shape: tuple[int, int], path: NDArray, half_width: float, reach
 
 
 def grow_cut_ends(grey: NDArray[np.uint8], inst: Instance, *, reach: float = 1.5, fraction: float = 0.5,
-                  gate: float = 0.6) -> Instance:
+                  gate: float = 0.6, trim: ShadowTrimConfig | None = ShadowTrimConfig(),
+                  others: list[Instance] = ()) -> Instance:
     """`inst` grown past each end where the body goes on (continuation score >= `gate`).
 
     Past such an end, pixels darker than `fraction` of the body's darkness
     level (against the leaf ring around the mask, `darkness_window`),
-    connected to the mask and inside the `end_corridor` up to `reach` body
-    widths on, are added; the grown mask is then cut back where the body's
-    rim ends (`trim_cast_shadow`: a growth into the larva's own shadow past
-    its tip, or into a dark region, has no rim). Returned unchanged where
-    nothing is grown, the mask is not a single plain body (a `strike_point`
-    flag), or it grew nothing that survives the trim. Where the leaf past
-    the cut is about as dark as the masked body (a deep shadow over the
-    body's end) the end test gives no verdict and nothing grows.
+    connected to the mask and inside the `end_corridor` (up to `reach` body
+    widths past the tip, plus half a width) are added; the grown mask is
+    then cut back where the body's rim ends (`trim_cast_shadow` with `trim`;
+    None: no cut): a growth into the larva's own shadow past its tip, or into
+    a dark region, has no rim. Only grown pixels can go; the mask's own stay.
+    No end grows whose corridor reaches another instance of `others` (two
+    larvae end to end: each tip would read as the body going on into the
+    other). Returned unchanged where nothing is grown, the mask is not a
+    single plain body (a `strike_point` flag, default settings), or nothing
+    grown survives the cut. Where the leaf past the cut is about as dark as
+    the masked body (a deep shadow over the body's end) the end test gives
+    no verdict and nothing grows.
     """
     sp = strike_point(inst.mask)
     if sp.path_xy is None or len(sp.path_xy) < 4 or sp.flags or not sp.body_width_px > 0:
@@ -114,7 +119,19 @@ def grow_cut_ends(grey: NDArray[np.uint8], inst: Instance, *, reach: float = 1.5
         return inst
     (X0, Y0), big, dark, level = win
     path = sp.path_xy + np.array([inst.offset_xy[0] - X0, inst.offset_xy[1] - Y0], float)
-    ok = big | end_corridor(big.shape, path, 0.5 * w, px, ends)
+    taken = np.zeros(big.shape, bool)
+    for o in others:
+        taken |= _placed(o, X0, Y0, *big.shape)
+    taken &= ~big
+    if taken.any():
+        taken = cv2.dilate(taken.view(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    ok = big.copy()
+    for k in ends:
+        lane = end_corridor(big.shape, path, 0.5 * w, px, (k,)) & ~big
+        if not (lane & taken).any():
+            ok |= lane
+    if not (ok & ~big).any():
+        return inst
     cand = ((dark >= fraction * level) & ok) | big
     n, lab = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
     hits = np.bincount(lab[big], minlength=n)
@@ -122,9 +139,22 @@ def grow_cut_ends(grey: NDArray[np.uint8], inst: Instance, *, reach: float = 1.5
     new = lab == int(np.argmax(hits))
     if int(new.sum()) <= int(big.sum()):
         return inst
-    new, _ = trim_cast_shadow(new, dark)
+    if trim is not None:
+        cut, _ = trim_cast_shadow(new, dark, trim)
+        new = big | (cut & new)
     if int(new.sum()) <= int(big.sum()):
         return inst
     ys, xs = np.nonzero(new)
     y0, x0 = int(ys.min()), int(xs.min())
     return Instance(new[y0:ys.max() + 1, x0:xs.max() + 1].copy(), (X0 + x0, Y0 + y0), inst.score, inst.label)
+
+
+def _placed(inst: Instance, x0: int, y0: int, h: int, w: int) -> NDArray[np.bool_]:
+    """`inst`'s mask in the window ``(x0, y0, w, h)`` (False outside it)."""
+    out = np.zeros((h, w), bool)
+    ix, iy = inst.offset_xy
+    ih, iw = inst.mask.shape
+    xa, ya, xb, yb = max(x0, ix), max(y0, iy), min(x0 + w, ix + iw), min(y0 + h, iy + ih)
+    if xa < xb and ya < yb:
+        out[ya - y0:yb - y0, xa - x0:xb - x0] = inst.mask[ya - iy:yb - iy, xa - ix:xb - ix]
+    return out

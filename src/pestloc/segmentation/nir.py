@@ -144,9 +144,9 @@ class NirConfig:
     grow_ends: bool = True                # accepted masks grow on past an end where the body goes on
                                           # (`ends.grow_cut_ends`; session 23): masks cut short where the
                                           # light or the background changes along the body
-    grow_reach: float = 1.5               # ... by at most this many body widths
+    grow_reach: float = 1.5               # ... by at most this many body widths (< 10)
     grow_fraction: float = 0.5            # ... over pixels darker than this share of the body's level
-    grow_gate: float = 0.6                # ... past an end whose continuation score is at least this
+    grow_gate: float = 0.6                # ... past an end whose continuation score is at least this (< 10)
     shadow_trim: ShadowTrimConfig | None = field(default_factory=ShadowTrimConfig)  # accepted masks lose
                                           # the larva's cast shadow (segmentation/shadow.py); None: off
     acceptance: AcceptanceModel | None = field(default_factory=lambda: _shipped_acceptance())
@@ -196,9 +196,12 @@ class NirConfig:
                 raise ValueError(f"the acceptance model was fitted on the candidates of {dict(self.acceptance.candidates)}, "
                                  f"this config makes {mine}: use `NirConfig.with_acceptance(model)` "
                                  "(or `acceptance=None` for the hand-set thresholds)")
-        if not (self.grow_reach > 0 and 0 < self.grow_fraction < 1 and self.grow_gate > 0):
-            raise ValueError("need `grow_reach` > 0, 0 < `grow_fraction` < 1 and `grow_gate` > 0, got "
-                             f"{self.grow_reach}, {self.grow_fraction}, {self.grow_gate}")
+        if not isinstance(self.grow_ends, (bool, np.bool_)):
+            raise TypeError(f"`grow_ends` must be True or False, got {self.grow_ends!r}")
+        for name, hi in (("grow_reach", 10.0), ("grow_fraction", 1.0), ("grow_gate", 10.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v < hi):
+                raise ValueError(f"`{name}` must be a number in (0, {hi:g}), got {v!r}")
         if self.shadow_trim is not None and not isinstance(self.shadow_trim, ShadowTrimConfig):
             raise TypeError(f"`shadow_trim` must be a ShadowTrimConfig or None, got {type(self.shadow_trim).__name__}")
         if not (self.split_step > 1 and self.split_steps >= 0 and 0 < self.touch_width_ratio <= 1):
@@ -273,8 +276,8 @@ class NirSegmenter:
         out = self._segment(grey)
         cfg = self.config
         if cfg.grow_ends and not self.keep_all:   # ends cut short grown back (`config.grow_ends`)
-            out = [grow_cut_ends(grey, t, reach=cfg.grow_reach, fraction=cfg.grow_fraction, gate=cfg.grow_gate)
-                   for t in out]
+            out = [grow_cut_ends(grey, t, reach=cfg.grow_reach, fraction=cfg.grow_fraction, gate=cfg.grow_gate,
+                                 trim=cfg.shadow_trim, others=out[:i] + out[i + 1:]) for i, t in enumerate(out)]
         if self._edge is not None:          # the rims re-decided (`config.edge_refiner`)
             out = self._edge(grey, out)
         return out
