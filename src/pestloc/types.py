@@ -136,6 +136,16 @@ class Instance:
         return (int(x0 + cols[0]), int(y0 + rows[0]),
                 int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
 
+    def in_window(self, x0: int, y0: int, h: int, w: int) -> NDArray[np.bool_]:
+        """The mask placed in the image window of top-left ``(x0, y0)`` and size ``(h, w)`` (False outside it)."""
+        out = np.zeros((h, w), bool)
+        ix, iy = self.offset_xy
+        ih, iw = self.mask.shape
+        xa, ya, xb, yb = max(x0, ix), max(y0, iy), min(x0 + w, ix + iw), min(y0 + h, iy + ih)
+        if xa < xb and ya < yb:
+            out[ya - y0:yb - y0, xa - x0:xb - x0] = self.mask[ya - iy:yb - iy, xa - ix:xb - ix]
+        return out
+
     @property
     def area_px(self) -> int:
         return int(np.count_nonzero(self.mask))

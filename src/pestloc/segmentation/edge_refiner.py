@@ -207,17 +207,6 @@ def _cropped(mask: NDArray[np.bool_], offset_xy, source: Instance) -> Instance:
                     source.score, source.label, unrefined=source)
 
 
-def _placed(inst: Instance, x0: int, y0: int, h: int, w: int) -> NDArray[np.bool_]:
-    """`inst`'s mask in the window ``(x0, y0, w, h)`` (False outside it)."""
-    out = np.zeros((h, w), bool)
-    ix, iy = inst.offset_xy
-    ih, iw = inst.mask.shape
-    xa, ya, xb, yb = max(x0, ix), max(y0, iy), min(x0 + w, ix + iw), min(y0 + h, iy + ih)
-    if xa < xb and ya < yb:
-        out[ya - y0:yb - y0, xa - x0:xb - x0] = inst.mask[ya - iy:yb - iy, xa - ix:xb - ix]
-    return out
-
-
 def _off_others(new: Instance, i: int, inputs: list[Instance], refined: list[Instance]) -> Instance:
     """`new` (the refinement of ``inputs[i]``) without the pixels it gained inside the other inputs' masks
     or the other `refined` masks; of several pieces, the one overlapping ``inputs[i]`` most."""
@@ -225,11 +214,11 @@ def _off_others(new: Instance, i: int, inputs: list[Instance], refined: list[Ins
     h, w = new.mask.shape
     taken = np.zeros((h, w), bool)
     for other in [t for j, t in enumerate(inputs) if j != i] + list(refined):
-        taken |= _placed(other, X0, Y0, h, w)
+        taken |= other.in_window(X0, Y0, h, w)
     if not (taken & new.mask).any():
         return new
     own = inputs[i]
-    mine = _placed(own, X0, Y0, h, w)
+    mine = own.in_window(X0, Y0, h, w)
     keep = new.mask & ~(taken & ~mine)
     if not keep.any():
         return own

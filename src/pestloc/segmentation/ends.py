@@ -121,7 +121,7 @@ def grow_cut_ends(grey: NDArray[np.uint8], inst: Instance, *, reach: float = 1.5
     path = sp.path_xy + np.array([inst.offset_xy[0] - X0, inst.offset_xy[1] - Y0], float)
     taken = np.zeros(big.shape, bool)
     for o in others:
-        taken |= _placed(o, X0, Y0, *big.shape)
+        taken |= o.in_window(X0, Y0, *big.shape)
     taken &= ~big
     if taken.any():
         taken = cv2.dilate(taken.view(np.uint8), np.ones((5, 5), np.uint8)) > 0
@@ -147,14 +147,3 @@ def grow_cut_ends(grey: NDArray[np.uint8], inst: Instance, *, reach: float = 1.5
     ys, xs = np.nonzero(new)
     y0, x0 = int(ys.min()), int(xs.min())
     return Instance(new[y0:ys.max() + 1, x0:xs.max() + 1].copy(), (X0 + x0, Y0 + y0), inst.score, inst.label)
-
-
-def _placed(inst: Instance, x0: int, y0: int, h: int, w: int) -> NDArray[np.bool_]:
-    """`inst`'s mask in the window ``(x0, y0, w, h)`` (False outside it)."""
-    out = np.zeros((h, w), bool)
-    ix, iy = inst.offset_xy
-    ih, iw = inst.mask.shape
-    xa, ya, xb, yb = max(x0, ix), max(y0, iy), min(x0 + w, ix + iw), min(y0 + h, iy + ih)
-    if xa < xb and ya < yb:
-        out[ya - y0:yb - y0, xa - x0:xb - x0] = inst.mask[ya - iy:yb - iy, xa - ix:xb - ix]
-    return out
