@@ -181,7 +181,8 @@ def test_shipped_model_is_the_default():
     assert NirConfig(acceptance=None).acceptance is None   # the hand-set thresholds
     assert NirConfig().select == m.candidates["select"] == "first"    # fitted on nir's own candidates
     assert threshold_nir().config.acceptance is None and threshold_nir().config == NirConfig(acceptance=None)
-    assert m.degree == 2 and m.threshold == 0.7
+    assert m.degree == 2 and m.threshold == 0.5 and m.features == ALL_FEATURES   # session 24's recipe
+    assert m.uses_bands and NirSegmenter(NirConfig(), scale=SCALE)._bands    # nir measures the bands
     assert m.meta["report"]["cross_validated"]["f1"] > m.meta["report"]["hand_set_rule"]["f1"]
     with pytest.raises(TypeError, match="AcceptanceModel"):
         NirConfig(acceptance="model.json")
@@ -244,7 +245,7 @@ def test_candidates_are_what_segment_decides_on(scene):
     assert all(seg._shape_ok(f) and "acceptance" in f for _, f in cands)
     acc = [(i.offset_xy, i.mask.tobytes()) for i, f in cands if f["ok"]]
     assert acc == [(i.offset_xy, i.mask.tobytes()) for i in out]
-    assert all((f["acceptance"] >= 0.7) == f["ok"] for _, f in cands)
+    assert all((f["acceptance"] >= seg.config.acceptance.threshold) == f["ok"] for _, f in cands)
     assert [i.score for i in out] == [f["acceptance"] for _, f in cands if f["ok"]]
 
 
@@ -252,7 +253,7 @@ def test_shipped_model_scores_pinned(scene):
     """The shipped model on this version's features: a change to `_features` or the model shows here."""
     seg = NirSegmenter(NirConfig(acceptance=shipped_acceptance()), scale=SCALE)
     got = [(c.offset_xy, f["acceptance"]) for c, f in seg.candidates(scene.left)]
-    want = [((667, 201), 0.987652), ((431, 265), 0.004884), ((582, 274), 0.006483), ((519, 399), 0.93023)]
+    want = [((667, 201), 0.997587), ((431, 265), 0.000712), ((582, 274), 0.000371), ((519, 399), 0.990285)]
     assert [g[0] for g in got] == [w[0] for w in want]
     np.testing.assert_allclose([g[1] for g in got], [w[1] for w in want], atol=2e-6)
 
@@ -290,7 +291,7 @@ def test_fit_nir_cli_on_generated_scenes(tmp_path, capsys):
     rep = m.meta["report"]
     assert rep["larvae"] >= 4 and rep["hand_set_rule"]["tp"] >= 1 and m.meta["folds"] == 2
     assert m.candidates == FIRST_CANDIDATES and rep["larvae"] >= rep["larvae_with_a_candidate"] >= 1
-    assert m.features == BASE_FEATURES and not m.uses_bands     # the default: the shipped model's features
+    assert m.features == ALL_FEATURES and m.uses_bands and m.threshold == 0.5   # the shipped model's recipe
     assert rep["images"] == 6 and rep["empty_frames"] == n_without >= 2
     assert 0 <= rep["hand_set_rule"]["fp_on_empty_frames"] <= rep["hand_set_rule"]["fp"]
     best = tmp_path / "best.json"

@@ -59,8 +59,9 @@ def fit_nir(
     depth_range_mm: tuple[float, float] = typer.Option(
         (400.0, 600.0), "--depth-range-mm",
         help="NEAR FAR, mm, of DATA's camera; sizes are read in mm at its middle: locate with the same range."),
-    threshold: float = typer.Option(0.7, "--threshold", help="Larva probability at which the model accepts "
-                                                             "a candidate (stored in the model)."),
+    threshold: float = typer.Option(0.5, "--threshold", help="Larva probability at which the model accepts "
+                                                             "a candidate (stored in the model; the shipped "
+                                                             "model's since session 24, 0.7 before)."),
     lam: float = typer.Option(3e-4, "--lam", help="L2 weight of the coefficients."),
     degree: int = typer.Option(2, "--degree", help="1: the features; 2: also their pairwise products."),
     folds: int = typer.Option(5, "--folds", help="Cross-validation folds over source images (0: none; at most "
@@ -70,12 +71,12 @@ def fit_nir(
                                                          "best: candidates of several refine and open fractions, "
                                                          "the accepted ones chosen by probability (non-maximum "
                                                          "suppression; docs/segmentation.md)."),
-    features: str = typer.Option("base", "--features", help="base: the ten base features (the shipped "
-                                                            "model's); bands: also the banding along the body "
-                                                            "(periodicity, amplitude; docs/segmentation.md). "
-                                                            "The bands are measured while collecting either "
-                                                            "way; a bands model costs `nir` about 1 ms more "
-                                                            "per candidate."),
+    features: str = typer.Option("bands", "--features", help="bands: the ten base features and the banding "
+                                                             "along the body (periodicity, amplitude; the "
+                                                             "shipped model's since session 24; "
+                                                             "docs/segmentation.md); base: the ten alone (about "
+                                                             "1 ms less per candidate in `nir`). The bands are "
+                                                             "measured while collecting either way."),
 ) -> None:
     """Fit which `nir` candidates are larvae (a logistic regression) and report it against the hand-set rule."""
     from ..io import read_calibration
