@@ -23,7 +23,8 @@ model fitted for one camera carries over to another focal length. A model
 may also use the banding along the body (`BAND_FEATURES`, session 21:
 `pestloc.segmentation.bands`): the periodicity of the darkness along the
 centre line and the log of its amplitude over the candidate's contrast.
-A model lists the features it uses (``features``, `ALL_FEATURES` order).
+A model lists the features it uses (``features``, `ALL_FEATURES` order);
+the shipped one (since session 24) uses all twelve and accepts at 0.5.
 
 `fit_acceptance` fits one (SciPy's L-BFGS-B on the exact loss and gradient);
 `candidate_rows` labels a segmenter's candidates against true masks, and

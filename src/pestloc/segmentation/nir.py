@@ -48,7 +48,8 @@ regions against the local leaf brightness, in two passes:
 
    By default (since session 20) a learned model decides instead of these
    appearance filters (``acceptance``, `pestloc.segmentation.acceptance`,
-   the shipped model); ``acceptance=None`` (``--segmenter nir-thresholds``)
+   the shipped model, which also measures the banding along each candidate,
+   `pestloc.segmentation.bands`); ``acceptance=None`` (``--segmenter nir-thresholds``)
    applies the hand-set filters. With ``select="best"`` (opt-in, for a model
    fitted so) every combination of ``refine_fractions`` and
    ``open_fractions`` is refined and the accepted pieces are chosen by the
