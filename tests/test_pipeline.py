@@ -1,5 +1,7 @@
 """End-to-end locating on generated scenes: accuracy with true masks, fire rule, vertical rig."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -203,6 +205,46 @@ def test_two_larvae_joined_under_one_mask_are_too_long(scenes):
         assert "too_long" in t.flags and "occluded" in t.flags and not t.fire
         return
     pytest.fail("no joined pair longer than 40 mm was located in the fixture's scenes")
+
+
+def test_a_band_joined_to_the_body_is_a_narrow_section(scenes):
+    """A true mask with a band half the body's width running on from one end: `narrow_section`, no shot.
+
+    The true masks themselves get no such flag (bodies are about equally wide end to end).
+    """
+    import cv2
+    from pestloc.strike import body_path
+    cfg = LocatorConfig(hole_check=False, max_narrow_section=1.0)
+    tested = 0
+    for s in scenes:
+        rig = StereoRig.from_calibration(s.calib)
+        insts = instances_from_labels(s.left_instances)
+        plain = Locator(rig, segmenter="nir", config=cfg).locate(s.left, s.right, instances=insts)
+        assert all("narrow_section" not in t.flags for t in plain.targets)
+        for g in s.gt["larvae"]:
+            m = s.left_instances == g["id"]
+            if g["flags"] or m.sum() < 400:
+                continue
+            path, cum = body_path(m)
+            if len(path) < 10:
+                continue
+            tip, inner = path[-1], path[-6]
+            u = (tip - inner) / np.linalg.norm(tip - inner)
+            w = g["body_width_px"]
+            end = tip + 2.5 * w * u               # 2.5 body widths on; a line drawn 0.4 w thick is about half
+            band = m.astype(np.uint8)             # as wide as the body
+            cv2.line(band, tuple(int(round(v)) for v in tip), tuple(int(round(v)) for v in end), 1,
+                     max(2, int(0.4 * w)))
+            inst = Instance.from_full_mask(band.astype(bool))
+            t = Locator(rig, segmenter="nir", config=cfg).locate(s.left, s.right, instances=[inst]).targets[0]
+            assert "narrow_section" in t.flags and "occluded" in t.flags and not t.fire
+            off = Locator(rig, segmenter="nir", config=replace(cfg, max_narrow_section=None))
+            assert "narrow_section" not in off.locate(s.left, s.right, instances=[inst]).targets[0].flags
+            tested += 1
+            break
+    assert tested >= 2
+    with pytest.raises(ValueError, match="max_narrow_section"):
+        LocatorConfig(max_narrow_section=0)
 
 
 def test_robot_frame(scenes):

@@ -39,7 +39,8 @@ from .roi_matching import RoiMatcher
 from .segmentation import Segmenter
 from .segmentation import get as get_segmenter
 from .segmentation.base import ScaleHint
-from .strike import StrikeConfig, end_cut_spans, end_width_ratios, midpoint_along, strike_point
+from .strike import (StrikeConfig, end_cut_spans, end_width_ratios, midpoint_along, narrow_section_widths,
+                     strike_point)
 from .triangulation import project_points, triangulate
 from .types import Instance
 
@@ -97,6 +98,10 @@ class LocatorConfig:
     max_body_length_mm: float | None = 40.0  # a longer body is flagged `too_long` and `occluded` (two larvae
                                             # under one mask); P. rapae's last instar is about 30 mm long,
                                             # the generator draws 15-35 mm; None: no limit
+    max_narrow_section: float | None = None  # a mask narrower than 3/4 of its body width along this many body
+                                            # widths of its path (away from the caps) is flagged
+                                            # `narrow_section` and `occluded`: a thinner band (a shadow line,
+                                            # a vein) joined to the body; None: no test (docs/pipeline.md)
     continuation_range: tuple[float, float] = (0.6, 2.0)   # end_checks.body_goes_on's score range
     centroid_search: bool = False           # segment the right image too; search near each pair's centroid disparity
     centroid_margin_px: float = 12.0        # half-width of that search (px of disparity)
@@ -114,6 +119,8 @@ class LocatorConfig:
             raise ValueError(f"`cut_end_on` must be 'unrefined', 'refined' or 'both', got {self.cut_end_on!r}")
         if self.max_body_length_mm is not None and not self.max_body_length_mm > 0:
             raise ValueError(f"`max_body_length_mm` must be > 0 or None, got {self.max_body_length_mm}")
+        if self.max_narrow_section is not None and not self.max_narrow_section > 0:
+            raise ValueError(f"`max_narrow_section` must be > 0 or None, got {self.max_narrow_section}")
         z0, z1 = self.depth_range_mm
         if not (0 < z0 < z1):
             raise ValueError(f"`depth_range_mm` must satisfy 0 < min < max, got {self.depth_range_mm}")
@@ -277,6 +284,11 @@ class Locator:
                 tgt.flags.append("occluded")
             elif cfg.continuation_check and self._goes_on(grey_l, inst, sp):
                 tgt.flags.append("occluded")       # the mask stops in the middle of the body
+            if (cfg.max_narrow_section is not None and sp.path_xy is not None
+                    and narrow_section_widths(inst.mask, sp.path_xy) >= cfg.max_narrow_section):
+                tgt.flags.append("narrow_section")  # a thinner band runs on from the body: the path's middle
+                if "occluded" not in tgt.flags:     # is not the larva's
+                    tgt.flags.append("occluded")
             timings["strike"] += _ms(t)
             if not np.all(np.isfinite(sp.point_xy)):
                 tgt.flags.append("no_strike_point")

@@ -68,7 +68,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from .skeleton import THIN_METHODS, _as_mask, thin
 
 __all__ = ["RULES", "StrikeConfig", "StrikePoint2D", "body_path", "chain_length", "end_cut_spans",
-           "end_width_ratios", "freeman_chain_code", "midpoint_along", "strike_point"]
+           "end_width_ratios", "freeman_chain_code", "midpoint_along", "narrow_section_widths", "strike_point"]
 
 RULES = ("skeleton_midpoint", "min_enclosing_circle", "centroid")
 _ARCLENGTHS = ("smoothed", "freeman")
@@ -761,6 +761,52 @@ def end_width_ratios(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.float64],
         d = _exit_distance(f, np.array([q, q]), np.array([n, -n]), 2 * width_px + 6)
         out.append(float(d.sum()) / width_px)
     return (out[0], out[1])
+
+
+def narrow_section_widths(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.float64], *,
+                          fraction: float = 0.75, cap: float = 0.75) -> float:
+    """Longest stretch of the body path along which the mask is narrow, in body widths.
+
+    The mask's width along the path is twice its distance transform at
+    each 1 px sample; the body's width is the 80th percentile of that
+    profile. A larva is about equally wide from one end to the other but
+    for its rounded caps, so samples within ``cap`` body widths of either
+    tip are left out; the longest run of the others narrower than
+    ``fraction`` of the body's width is returned over that width. A mask
+    that runs on along a thinner band touching the body (a shadow line, a
+    vein, a leaf edge's shadow) has a long narrow stretch, and the midpoint
+    of its path is not the larva's (docs/pipeline.md, "Narrow sections").
+    ``path_xy`` is the mask's body path (`strike_point` or `body_path`), in
+    the crop's coordinates; 0.0 for a path too short to say.
+
+    Examples
+    --------
+    >>> import cv2
+    >>> capsule = np.zeros((40, 150), np.uint8); _ = cv2.line(capsule, (15, 20), (95, 20), 1, 16)
+    >>> round(narrow_section_widths(capsule.astype(bool), strike_point(capsule.astype(bool)).path_xy), 1)
+    0.0
+    >>> _ = cv2.line(capsule, (95, 20), (140, 20), 1, 8)                # a band half as wide runs on
+    >>> round(narrow_section_widths(capsule.astype(bool), strike_point(capsule.astype(bool)).path_xy), 1)
+    1.9
+    """
+    path = np.asarray(path_xy, float)
+    mask = _as_mask(mask_crop, "mask_crop")
+    if len(path) < 3 or not mask.any():
+        return 0.0
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    ss = np.arange(0.0, cum[-1], 1.0)
+    xs = np.clip(np.rint(np.interp(ss, cum, path[:, 0])).astype(int), 0, mask.shape[1] - 1)
+    ys = np.clip(np.rint(np.interp(ss, cum, path[:, 1])).astype(int), 0, mask.shape[0] - 1)
+    edt = cv2.distanceTransform(np.pad(mask.view(np.uint8), 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    width = 2.0 * edt[ys, xs]
+    ref = float(np.percentile(width, 80)) if len(width) else 0.0
+    if not ref > 0:
+        return 0.0
+    narrow = (width < fraction * ref) & (ss >= cap * ref) & (ss <= cum[-1] - cap * ref)
+    if not narrow.any():
+        return 0.0
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], narrow.view(np.int8), [0]])))
+    return float(np.max(edges[1::2] - edges[::2])) / ref
 
 
 def end_cut_spans(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.float64], width_px: float, *,

@@ -23,7 +23,8 @@ def register(app: typer.Typer) -> None:
 
 def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                   centroid_search: bool = False, continuation_check: bool = False, nir_acceptance: str | None = None,
-                  edge_refiner: str | None = None, max_body_length_mm: float = 40.0):
+                  edge_refiner: str | None = None, max_body_length_mm: float = 40.0,
+                  max_narrow_section: float | None = None):
     from ..pipeline import Locator, LocatorConfig
     from ..rectification import StereoRig
     from ..segmentation import available
@@ -41,7 +42,9 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
                             workspace_mm=tuple(workspace_mm) if workspace_mm else None,
                             z_tolerance_mm=z_tolerance_mm, centroid_search=centroid_search,
                             continuation_check=continuation_check,
-                            max_body_length_mm=max_body_length_mm if max_body_length_mm else None)
+                            max_body_length_mm=max_body_length_mm if max_body_length_mm else None,
+                            max_narrow_section=(LocatorConfig.max_narrow_section if max_narrow_section is None
+                                                else max_narrow_section or None))
     except ValueError as e:
         raise InputError(str(e)) from None
     robot = io.read_extrinsics(extrinsics) if extrinsics else None
@@ -124,11 +127,16 @@ def locate(
         40.0, "--max-body-length-mm",
         help="Do not fire at a body longer than this (flags too_long, occluded): most likely two larvae under "
              "one mask. P. rapae's last instar is about 30 mm long; 0: no limit."),
+    max_narrow_section: float = typer.Option(
+        None, "--max-narrow-section",
+        help="Do not fire where the mask is narrower than 3/4 of the body along this many body widths of its "
+             "path (flags narrow_section, occluded): a shadow band or vein joined to the body. Default: the "
+             "pipeline's (docs/pipeline.md); 0: no test."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                                    centroid_search, continuation_check, nir_acceptance, edge_refiner,
-                                   max_body_length_mm)
+                                   max_body_length_mm, max_narrow_section)
     lp, rp = Path(left), Path(right)
     many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
     if not many:
