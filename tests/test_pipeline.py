@@ -386,6 +386,28 @@ def test_cut_end_flags_an_oblique_cut():
     assert not Locator(rig, segmenter="nir", config=LocatorConfig(cut_edge_span=0))._cut_end(m, sp)
 
 
+def test_cut_end_thresholds_pass_a_blunt_end_and_flag_a_square_one():
+    """Session 25's thresholds (1.0, 0.75): a bar with 2 px corner radii (width ratio 0.95, the blunt
+    ends of a Mask R-CNN mask) is not a cut; the old (0.95, 0.7) called it one; a square end still is."""
+    import cv2
+    from pestloc.strike import strike_point
+    rig = StereoRig.from_calibration(default_calibration(rng=0))
+
+    def bar(r, t=14):
+        m = np.zeros((60, 220), np.uint8)
+        cv2.rectangle(m, (30 + r, 23), (190 - r, 22 + t), 1, -1)
+        cv2.rectangle(m, (30, 23 + r), (190, 22 + t - r), 1, -1)
+        for cx, cy in ((30 + r, 23 + r), (190 - r, 23 + r), (30 + r, 22 + t - r), (190 - r, 22 + t - r)):
+            cv2.circle(m, (cx, cy), r, 1, -1)
+        return m.astype(bool)
+
+    new, old = Locator(rig, segmenter="nir"), Locator(rig, segmenter="nir", config=LocatorConfig(
+        cut_end_ratio=0.95, cut_edge_span=0.7))
+    blunt, square = bar(2), bar(0)
+    assert not new._cut_end(blunt, strike_point(blunt)) and old._cut_end(blunt, strike_point(blunt))
+    assert new._cut_end(square, strike_point(square)) and old._cut_end(square, strike_point(square))
+
+
 def test_local_angle_to_the_rows_follows_a_bent_body():
     """An L-shaped path: along the rows on one arm (cos^2 near 1), across them on the other (near 0),
     where the end-to-end direction gives one value (about 1/2) for the whole body."""

@@ -73,8 +73,9 @@ class LocatorConfig:
     along_min_score: float = 0.5            # min ZNCC of the along-body (derivative) matches
     whole_blend: bool = True                # blend the whole-mask match in by sin^2 of the body's angle to the rows
     min_matched_fraction: float = 0.65      # fewer matched path samples than this share: low_match
-    cut_end_ratio: float = 0.95             # an end this wide (share of the width) 0.15 widths in: occluded
-    cut_edge_span: float = 0.7              # an end closed by a straight edge this long across the body: occluded
+    cut_end_ratio: float = 1.0              # an end wider than this (share of the width) 0.15 widths in: occluded
+    cut_edge_span: float = 0.75             # an end closed by a straight edge this long across the body: occluded
+                                            # (0.95 and 0.7 before session 25; docs/pipeline.md)
     cut_end_on: str = "both"                # which mask's ends `_cut_end` tests where the edge refiner ran:
                                             # "unrefined" (the segmenter's), "refined", or "both"
     max_profile_rms_px: float = 0.7         # profile residuals above this RMS (not a body on a leaf): low_match
@@ -365,7 +366,10 @@ class Locator:
         shadow along one side). On the true masks of the 1405 unflagged
         larvae of the tune, report and lock seeds a span of 0.7 flags 7,
         each 1-9 % hidden under a leaf edge (the generator flags only < 90 %
-        visible; docs/pipeline.md).
+        visible; docs/pipeline.md). Session 24's Mask R-CNN draws blunter
+        ends still, so session 25 raised them from 0.95 and 0.7 to 1.0 and
+        0.75 (a rule written first, checked on fresh seeds: `maskrcnn` 13
+        more hits for 4 more misses, `nir` 2 more hits; docs/pipeline.md).
         Ends cut by the image border are ``truncated`` already.
         """
         cfg = self.config
