@@ -775,7 +775,8 @@ def narrow_section_widths(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.floa
     ``fraction`` of the body's width is returned over that width. A mask
     that runs on along a thinner band touching the body (a shadow line, a
     vein, a leaf edge's shadow) has a long narrow stretch, and the midpoint
-    of its path is not the larva's (docs/pipeline.md, "Narrow sections").
+    of its path is not the larva's (docs/pipeline.md, "Flags from each
+    target's own evidence").
     ``path_xy`` is the mask's body path (`strike_point` or `body_path`), in
     the crop's coordinates; 0.0 for a path too short to say.
 
