@@ -91,7 +91,10 @@ def _print_3d(name, scenes, results) -> None:
     """3D error of the pipeline on the unflagged larvae it detects (mask IoU >= 0.5) and may fire at.
 
     Over located targets without a blocking flag (`pestloc.pipeline.BLOCKING_FLAGS`), as issue #5's
-    goals are stated for the true masks (benchmarks/accuracy_truth.py).
+    goals are stated for the true masks (benchmarks/accuracy_truth.py). Then every shot the robot would
+    fire (``fire`` true), at any larva, flagged or not, and at no larva: a hit is within the 1.4 mm spot
+    radius, a miss is further off (session 25: a change that helps the unflagged larvae can cost shots at
+    the flagged ones).
     """
     from pestloc.evaluation import EvaluationConfig, SceneTruth, evaluate
     from pestloc.pipeline import BLOCKING_FLAGS
@@ -106,11 +109,14 @@ def _print_3d(name, scenes, results) -> None:
         return
     n3 = np.linalg.norm(err, axis=1)
     m = np.abs(err).mean(axis=0)
+    st = rep["strike"]
     print(f"3D, {name}: {len(err)} located of {len(tp)} detected unflagged larvae "
           f"(of {sum(1 for s in scenes for g in s['gt']['larvae'] if not g['flags'])}); mean |dX| / |dY| / |dZ| "
           f"{m[0]:.3f} / {m[1]:.3f} / {m[2]:.3f} mm, max 3D {n3.max():.2f} mm, hits (<= 1.4 mm) {int((n3 <= 1.4).sum())}, "
           f"{int((n3 > 1).sum())} above 1 mm: "
-          + ", ".join(f"scene {t['scene']} larva {t['gt_id']} {e:.2f} mm" for t, e in zip(used, n3) if e > 1))
+          + ", ".join(f"scene {t['scene']} larva {t['gt_id']} {e:.2f} mm" for t, e in zip(used, n3) if e > 1)
+          + f"; every shot (fire=true, all larvae, flagged ones too): {st['fired'] + st['fired_fp']} fired, "
+            f"{st['fired_hits']} hits, {st['fired'] - st['fired_hits']} misses, {st['fired_fp']} at no larva")
 
 
 def _time_interleaved(pairs, reps=7) -> list[float]:
