@@ -796,8 +796,8 @@ def narrow_section_widths(mask_crop: NDArray[np.bool_], path_xy: NDArray[np.floa
         return 0.0
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
     ss = np.arange(0.0, cum[-1], 1.0)
-    xs = np.clip(np.rint(np.interp(ss, cum, path[:, 0])).astype(int), 0, mask.shape[1] - 1)
-    ys = np.clip(np.rint(np.interp(ss, cum, path[:, 1])).astype(int), 0, mask.shape[0] - 1)
+    pts = np.rint(_interp_many(path, cum, ss)).astype(int)
+    xs, ys = np.clip(pts[:, 0], 0, mask.shape[1] - 1), np.clip(pts[:, 1], 0, mask.shape[0] - 1)
     edt = cv2.distanceTransform(np.pad(mask.view(np.uint8), 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
     width = 2.0 * edt[ys, xs]
     ref = float(np.percentile(width, 80)) if len(width) else 0.0
