@@ -11,11 +11,14 @@ and the median of ``--repeats`` runs is printed per frame, with the
 plain-Otsu baseline (`OtsuSegmenter`: blur, global Otsu, components, instances)
 measured in the same run, and the bare reference ``otsu-cc`` (the same
 blur, threshold and ``connectedComponentsWithStats``, without building
-instances) with the ratio to it. ``--compare-nir`` also times
-another version of the nir module (e.g. a copy of the old one).
+instances) with the ratio to it; ``nir-1proc`` is `nir` in one process
+(``workers=1``: no helper process, `pestloc.segmentation.helper`), with the
+ratio of `nir` to it. ``--compare-nir`` also times another version of the
+nir module (e.g. a copy of the old one).
 
 Last, the whole ``Locator.locate`` of the same pairs is timed with
-``nir`` and with ``nir`` without its shadow trim, taking turns.
+``nir``, with ``nir`` in one process and with ``nir`` without its shadow
+trim, taking turns.
 
 The stage table times the nir segmenter's own functions (inclusive: a
 function's time contains the functions it calls) with wrappers, in
@@ -83,8 +86,9 @@ def _instrument(mod, seg) -> dict[str, list[float]]:
 
 
 def _stages(mod, frames, scale, repeats: int) -> list[tuple[str, float, float]]:
-    """(stage, ms per frame, calls per frame) of an instrumented fresh segmenter."""
-    seg = mod.NirSegmenter(scale=scale)
+    """(stage, ms per frame, calls per frame) of an instrumented fresh segmenter, in one process (the
+    wrappers do not reach the helper process)."""
+    seg = _one_process(mod, scale)
     originals = {n: getattr(mod, n) for n in FUNCTIONS if hasattr(mod, n)}
     log = _instrument(mod, seg)
     try:
@@ -105,6 +109,14 @@ def _stages(mod, frames, scale, repeats: int) -> list[tuple[str, float, float]]:
             ("low-res pass (whole - _refine)", 1e3 * (sum(totals) - sum(log.get("_refine", []))) / k, 1.0)]
     rows += [(n, 1e3 * sum(log[n]) / k, len(log[n]) / k) for n in METHODS + FUNCTIONS if n in log]
     return rows
+
+
+def _one_process(mod, scale):
+    """`mod`'s NirSegmenter without the helper process (older versions had none)."""
+    try:
+        return mod.NirSegmenter(scale=scale, workers=1)
+    except TypeError:
+        return mod.NirSegmenter(scale=scale)
 
 
 def main() -> None:
@@ -136,13 +148,16 @@ def main() -> None:
     if args.compare_nir is not None:
         mods["nir-cmp"] = _load("pestloc.segmentation._nir_speed_cmp", args.compare_nir)
     segs = {name: m.NirSegmenter(scale=scale) for name, m in mods.items()}
+    segs["nir-1proc"] = _one_process(nir, scale)
+    from pestloc.segmentation import helper
+    helper.wait_until_ready()
     segs["otsu"] = nir.OtsuSegmenter()
     segs["otsu-cc"] = _OtsuComponents()
     h, w = frames[0].shape
     print(f"{len(frames)} frames {w}x{h} (preset {cfg.preset}, {cfg.n_larvae} larvae), {args.threads} OpenCV "
           f"threads, median of {args.repeats} interleaved runs after a warm-up")
     names = list(segs)
-    print(f"{'frame':<7}" + "".join(f"{n + ' ms':>12}" for n in names) + f"{'nir/otsu-cc':>12}"
+    print(f"{'frame':<7}" + "".join(f"{n + ' ms':>12}" for n in names) + f"{'nir/otsu-cc':>12}{'nir/1proc':>12}"
           + (f"{'nir / cmp':>12}" if "nir-cmp" in segs else "") + f"{'instances':>11}")
     per = defaultdict(list)
     for i, im in enumerate(frames):
@@ -150,10 +165,12 @@ def main() -> None:
         for n in names:
             per[n].append(ms[n])
         print(f"s{i:<6}" + "".join(f"{ms[n]:>12.1f}" for n in names) + f"{ms['nir'] / ms['otsu-cc']:>11.2f}x"
+              + f"{ms['nir'] / ms['nir-1proc']:>11.2f}x"
               + (f"{ms['nir'] / ms['nir-cmp']:>11.2f}x" if "nir-cmp" in ms else "")
               + f"{len(segs['nir'].segment(im)):>11}")
     med = {n: float(np.median(v)) for n, v in per.items()}
     print(f"{'median':<7}" + "".join(f"{med[n]:>12.1f}" for n in names) + f"{med['nir'] / med['otsu-cc']:>11.2f}x"
+          + f"{med['nir'] / med['nir-1proc']:>11.2f}x"
           + (f"{med['nir'] / med['nir-cmp']:>11.2f}x" if "nir-cmp" in med else ""))
     for name, m in mods.items():
         print(f"\nstages of {name} ({m.__file__}), inclusive ms per frame, mean of {args.repeats} x "
@@ -173,6 +190,7 @@ def _time_locate(scenes, scale, repeats: int) -> None:
     from pestloc.segmentation.nir import NirConfig, NirSegmenter
     rig = StereoRig.from_calibration(scenes[0].calib)
     locs = {"nir": Locator(rig, segmenter=NirSegmenter(scale=scale)),
+            "nir, one process": Locator(rig, segmenter=NirSegmenter(scale=scale, workers=1)),
             "nir, no shadow trim": Locator(rig, segmenter=NirSegmenter(NirConfig(shadow_trim=None), scale=scale))}
     total, seg = defaultdict(list), defaultdict(list)
     for loc in locs.values():

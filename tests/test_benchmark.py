@@ -48,8 +48,10 @@ def test_scaled_calibration_and_roi():
 def test_stages_and_reference(scenes):
     memo = {}
     st = bm.bench_stages(scenes, CFG, memo=memo)
-    assert st["runs"] == {"nir": 1, "gt_masks": 1}
-    for label in ("nir", "gt_masks"):
+    assert st["runs"] == {"nir": 1, "nir_one_process": 1, "gt_masks": 1}
+    # the helper process changes the time, never the targets
+    assert st["accuracy"]["nir_one_process"] == st["accuracy"]["nir"]
+    for label in ("nir", "nir_one_process", "gt_masks"):
         t = st["timings_ms"][label]
         assert set(t) == set(bm.STAGE_KEYS)
         assert _finite_positive(t["total"]["median"]) and _finite_positive(t["decode"]["median"])

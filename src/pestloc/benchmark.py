@@ -276,7 +276,14 @@ def _accuracy_block(rep: dict) -> dict[str, Any]:
                            for p in rep["per_target"] if p["match"] == "tp"]}
 
 
+ONE_PROCESS = "nir, one process"      # `run_segmenter`'s name for `nir` without its helper process (`workers=1`)
+
+
 def _locator(calib: StereoCalibration, segmenter="nir", config: LocatorConfig = LocatorConfig()) -> Locator:
+    if segmenter == ONE_PROCESS:
+        from .segmentation.base import ScaleHint
+        from .segmentation.nir import NirSegmenter
+        segmenter = NirSegmenter(scale=ScaleHint(calib.left.fx, config.depth_range_mm), workers=1)
     return Locator(StereoRig.from_calibration(calib, warn=False), segmenter=segmenter, config=config)
 
 
@@ -298,6 +305,9 @@ def run_segmenter(scenes: list[BenchScene], cfg: BenchConfig, segmenter: str = "
     if memo is not None and key in memo:
         return memo[key]
     runs, dets = [], []
+    if not gt_masks and segmenter in ("nir", "nir-learned", "nir-thresholds", "maskrcnn"):
+        from .segmentation.helper import wait_until_ready
+        wait_until_ready()                 # timed runs all share the frame with the helper (if it can run)
     label = "ground-truth masks" if gt_masks else f"{segmenter} segmenter"
     with progress(f"locate: {label}", len(scenes)) as advance:
         for s in scenes:
@@ -318,8 +328,9 @@ def bench_stages(scenes: list[BenchScene], cfg: BenchConfig, *, memo: dict | Non
     out: dict[str, Any] = {"image_wh": list(scenes[0].calib.image_size_wh), "roi": centred_roi(cfg.roi_wh),
                            "n_scenes": len(scenes), "repeats": cfg.repeats, "warmup": cfg.warmup,
                            "runs": {}, "timings_ms": {}, "accuracy": {}}
-    for label, gt in (("nir", False), ("gt_masks", True)):
-        r = run_segmenter(scenes, cfg, "nir", gt_masks=gt, memo=memo, progress=progress)
+    for label, seg, gt in (("nir", "nir", False), ("nir_one_process", ONE_PROCESS, False),
+                           ("gt_masks", "nir", True)):
+        r = run_segmenter(scenes, cfg, seg, gt_masks=gt, memo=memo, progress=progress)
         out["runs"][label] = r["runs"]
         out["timings_ms"][label] = r["timings_ms"]
         out["accuracy"][label] = _no_per_target(r["accuracy"])
@@ -719,6 +730,8 @@ def run_benchmark(cfg: BenchConfig, cache: SceneCache, *, sections=SECTIONS, pro
     if "rig" in sections:
         rep["rig"] = bench_rig(cache, cfg, scaling=rep.get("scaling"), progress=progress)
     rep["machine"]["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    from .segmentation.helper import status
+    rep["machine"]["helper"] = status()
     rep["scenes_rendered"] = cache.rendered
     rep["wall_s"] = time.perf_counter() - t0
     return rep

@@ -34,6 +34,13 @@ def _mmm(s: dict, nd: int = 1) -> str:
     return "–" if s.get("median") is None else f"{s['median']:.{nd}f} [{s['min']:.{nd}f}–{s['max']:.{nd}f}]"
 
 
+def _ratio(a: dict, b: dict) -> str:
+    """Median of `a` over median of `b` (``0.70x``); – where either is missing or `b` is 0."""
+    if a.get("median") is None or not b.get("median"):
+        return "–"
+    return f"{a['median'] / b['median']:.2f}x"
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(r) + " |" for r in rows]
@@ -65,10 +72,19 @@ def to_markdown(rep: dict) -> str:
         where = f"centred ROI {w}x{h} of the 3072x2048 sensor" if st["roi"] else f"full frames {w}x{h}"
         L += [f"## Stages (ms per pair; median [min–max] of {st['runs']['nir']} runs: {st['n_scenes']} scenes x "
               f"{st['repeats']} repeats after {st['warmup']} warm-up; {where})", ""]
-        rows = [[k, _mmm(st["timings_ms"]["nir"][k]), _mmm(st["timings_ms"]["gt_masks"][k])] for k in STAGE_KEYS]
-        L += _table(["stage", "NIR pipeline", "ground-truth masks (no segmentation)"], rows)
+        one = st["timings_ms"].get("nir_one_process")
+        rows = [[k, _mmm(st["timings_ms"]["nir"][k])] + ([_mmm(one[k]), _ratio(st["timings_ms"]["nir"][k], one[k])]
+                                                         if one else []) + [_mmm(st["timings_ms"]["gt_masks"][k])]
+                for k in STAGE_KEYS]
+        L += _table(["stage", "NIR pipeline"] + (["NIR, one process", "ratio"] if one else [])
+                    + ["ground-truth masks (no segmentation)"], rows)
+        hp = m.get("helper") or {}
         L += ["`total` excludes `decode` (cv2.imdecode of both PNGs). `rectify` is the point rectification; "
-              "the ROI remaps are inside `match`.", ""]
+              "the ROI remaps are inside `match`. The NIR pipeline refines its candidates in two processes "
+              "(`pestloc.segmentation.helper`: " + (f"the helper refined {hp['jobs']} seeds in this run"
+                                                     if hp.get("jobs") else "**not used in this run**")
+              + "); `NIR, one process` is the same with `workers=1` (the same targets), and `ratio` the NIR "
+              "pipeline's median over it.", ""]
         L += ["### Accuracy (mm, matched targets; strike hit = 3D error within 1.4 mm)", ""]
         rows = []
         for k, v in st["accuracy"].items():

@@ -156,6 +156,10 @@ class AcceptanceModel:
         object.__setattr__(self, "_arrays", tuple(np.asarray(v, np.float64) for v in (
             self.base_mean, self.base_std, self.mean, self.std, self.coef)))
 
+    def __reduce__(self):
+        """Pickled as its dict (`to_dict`; the read-only ``candidates`` mapping does not pickle)."""
+        return (_from_dict, (self.to_dict(),))
+
     @property
     def uses_bands(self) -> bool:
         """Whether the model needs the band features (`NirSegmenter` computes them only then)."""
@@ -218,6 +222,10 @@ class AcceptanceModel:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise InputError(f"{p}: unreadable acceptance model ({type(e).__name__})") from None
         return cls.from_dict(d, name=str(p))
+
+
+def _from_dict(d: dict) -> AcceptanceModel:
+    return AcceptanceModel.from_dict(d)
 
 
 @lru_cache(maxsize=1)

@@ -78,6 +78,7 @@ from .bands import band_features
 from .base import ScaleHint, instances_from_labels, to_grey
 from .ends import grow_cut_ends
 from .crossing import CrossingConfig, split_crossing
+from .helper import SeedJob, default_workers, refine_seeds
 from .shadow import ShadowTrimConfig, trim_cast_shadow
 
 
@@ -229,6 +230,11 @@ class NirSegmenter:
     keep_all : bool
         Return every refined candidate, not only accepted ones (diagnostics);
         `last_features` lists their features, ``"ok"`` tells acceptance.
+    workers : int, optional
+        Processes that refine a frame's candidates: 2 shares them with a
+        helper process on a second core (`pestloc.segmentation.helper`; the
+        same result), 1 keeps them in this one. Default: ``PESTLOC_WORKERS``,
+        else 2 on a machine with two or more CPUs.
 
     Examples
     --------
@@ -238,7 +244,10 @@ class NirSegmenter:
     """
 
     def __init__(self, config: NirConfig | None = None, *, scale: ScaleHint | None = None,
-                 keep_all: bool = False) -> None:
+                 keep_all: bool = False, workers: int | None = None) -> None:
+        if workers is not None and not (isinstance(workers, (int, np.integer)) and workers >= 1):
+            raise ValueError(f"`workers` must be a whole number >= 1, got {workers!r}")
+        self.workers = default_workers() if workers is None else int(workers)
         cfg = config or NirConfig()
         if scale is not None:
             cfg = replace(cfg, scale=scale)
@@ -339,9 +348,9 @@ class NirSegmenter:
                                                                          int(np.ceil(w / ds)), int(np.ceil(h / ds)))))
                 continue
             seeds.append(((x, y, w, h), lab[y:y + h, x:x + w] == i, 0.0))
-        for box, seed, t_used in seeds:
-            for inst, feat in self._refine(grey, bg, box, seed, thr, floor, t_used * cfg.split_refine_ratio,
-                                           collect=collect):
+        jobs = [self._seed_job(grey, bg, box, seed, t_used * cfg.split_refine_ratio) for box, seed, t_used in seeds]
+        for found in refine_seeds(self, jobs, thr, floor, collect):   # on two cores where it pays (`helper`)
+            for inst, feat in found:
                 out.append(inst)
                 self.last_features.append(feat)
         if cfg.select == "best":
@@ -426,18 +435,20 @@ class NirSegmenter:
         otsu = cv2.threshold(sample.reshape(1, -1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)[0] / 255.0
         return float(max(otsu, cfg.min_darkness))
 
-    def _refine(self, grey, bg, box, seed_lr, thr, floor, t_min=0.0, collect=False):
-        """Accepted full-resolution (instance, features) of one low-res seed.
+    def _refine(self, job: SeedJob, thr: float, floor: float, collect: bool = False):
+        """Accepted full-resolution (instance, features) of one low-res seed (`_seed_job`).
 
-        ``box`` is the seed's low-res box, ``seed_lr`` its mask there. The
-        mask is the region darker than ``refine_fractions[0]`` of the
-        candidate's level (and than `t_min`, the threshold that split it
+        ``job.box`` is the seed's low-res box, ``job.seed_lr`` its mask there.
+        The mask is the region darker than ``refine_fractions[0]`` of the
+        candidate's level (and than ``job.t_min``, the threshold that split it
         off a bigger component); when no piece of it passes the filters,
         the next, higher fractions are tried (lighter attached shadows and
-        touching neighbours then come apart).
+        touching neighbours then come apart). A job holds every pixel that
+        this reads, so it runs as well in the helper process (`helper`).
         """
         cfg = self.config
-        crop = self._crop(grey, bg, box, seed_lr, floor)
+        t_min = job.t_min
+        crop = self._crop(job, floor)
         if crop is None:
             return []
         (X0, Y0), s, bgu, d, seed = crop
@@ -499,12 +510,12 @@ class NirSegmenter:
                                     (xy[0] + wx, xy[1] + wy), collect, tag=(frac, open_fraction), memo=memos[j])
         return out
 
-    def _crop(self, grey, bg, box, seed_lr, floor):
-        """Full-resolution arrays of a low-res seed's box, padded by half the widest body.
+    def _seed_job(self, grey, bg, box, seed_lr, t_min: float) -> SeedJob:
+        """A low-res seed and the windows of the frame (full-res `grey`, low-res `bg`) that `_refine` reads.
 
-        Returns ``(X0, Y0)``, the smoothed image ``s``, the upsampled
-        background ``bgu``, the relative darkness ``d`` (float32) and the
-        seed mask there; None when the seed vanishes at full resolution.
+        The full-resolution window is the seed's box padded by half the
+        widest body (and clipped to the frame); the low-res one covers it.
+        The windows are views of the frame.
         """
         cfg = self.config
         H, W = grey.shape
@@ -513,16 +524,31 @@ class NirSegmenter:
         x, y, w, h = box
         X0, Y0 = max(int(x / ds) - pad, 0), max(int(y / ds) - pad, 0)
         X1, Y1 = min(int((x + w) / ds) + pad, W), min(int((y + h) / ds) + pad, H)
-        s = cv2.GaussianBlur(grey[Y0:Y1, X0:X1], (0, 0), cfg.blur_sigma_px).astype(np.float32)
         lx0, ly0 = int(X0 * ds), int(Y0 * ds)
         lx1, ly1 = min(int(np.ceil(X1 * ds)) + 1, bg.shape[1]), min(int(np.ceil(Y1 * ds)) + 1, bg.shape[0])
+        return SeedJob(tuple(box), seed_lr, float(t_min), (X0, Y0), grey[Y0:Y1, X0:X1], (lx0, ly0),
+                       bg[ly0:ly1, lx0:lx1])
+
+    def _crop(self, job: SeedJob, floor):
+        """Full-resolution arrays of a seed job's window.
+
+        Returns ``(X0, Y0)``, the smoothed image ``s``, the upsampled
+        background ``bgu``, the relative darkness ``d`` (float32) and the
+        seed mask there; None when the seed vanishes at full resolution.
+        """
+        cfg = self.config
+        ds = cfg.detect_scale
+        x, y, w, h = job.box
+        (X0, Y0), (lx0, ly0) = job.xy, job.xy_lowres
+        s = cv2.GaussianBlur(job.grey, (0, 0), cfg.blur_sigma_px).astype(np.float32)
         # full-res pixel u sits at low-res (u + 0.5) * ds - 0.5
         M = np.array([[ds, 0, (X0 + 0.5) * ds - 0.5 - lx0], [0, ds, (Y0 + 0.5) * ds - 0.5 - ly0]], np.float32)
-        size = (X1 - X0, Y1 - Y0)
-        bgu = cv2.warpAffine(bg[ly0:ly1, lx0:lx1].astype(np.float32), M, size,
+        size = (job.grey.shape[1], job.grey.shape[0])
+        bgu = cv2.warpAffine(job.bg.astype(np.float32), M, size,
                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-        seed_c = np.zeros((ly1 - ly0, lx1 - lx0), np.uint8)
+        seed_c = np.zeros(job.bg.shape, np.uint8)
         sy, sx = y - ly0, x - lx0
+        seed_lr = job.seed_lr
         seed_c[sy:sy + h, sx:sx + w] = seed_lr[:seed_c.shape[0] - sy, :seed_c.shape[1] - sx]
         seed = cv2.warpAffine(seed_c, M, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP).view(bool)
         if not seed.any():
