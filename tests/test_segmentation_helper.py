@@ -71,6 +71,42 @@ def test_a_helper_that_dies_is_replaced_by_this_process(frames, fresh_helper):
     assert _result(two, frames[1]) == expected           # and on, in one process, without more warnings
 
 
+def test_a_frame_interrupted_here_leaves_no_answer_for_the_next(frames, fresh_helper, monkeypatch):
+    one = NirSegmenter(scale=SCALE, workers=1)
+    expected = _result(one, frames[1])
+    two = NirSegmenter(scale=SCALE, workers=2)
+    assert helper.wait_until_ready()
+    plain = NirSegmenter._refine
+
+    def interrupted(self, *a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(NirSegmenter, "_refine", interrupted)     # this process only: the child's is intact
+    with pytest.raises(KeyboardInterrupt):
+        two.segment(frames[0])
+    monkeypatch.setattr(NirSegmenter, "_refine", plain)
+    with pytest.warns(RuntimeWarning, match="interrupted"):
+        assert _result(two, frames[1]) == expected
+
+
+def test_only_a_plain_segmenter_is_shared(fresh_helper):
+    class Sub(NirSegmenter):
+        pass
+    seg = NirSegmenter(scale=SCALE, workers=2)
+    assert helper._plain(seg) and not helper._plain(Sub(scale=SCALE))
+    assert helper._plain(NirSegmenter(scale=SCALE, workers=2, config=None))
+    seg._pieces = lambda *a, **k: []                             # a patched instance keeps its work here
+    assert not helper._plain(seg)
+
+
+def test_a_child_that_cannot_start_is_reported_without_waiting(fresh_helper, monkeypatch):
+    import time
+    monkeypatch.setattr(helper.sys, "executable", "/bin/false")
+    t = time.perf_counter()
+    assert not helper.wait_until_ready(timeout_s=20.0)
+    assert time.perf_counter() - t < 10.0
+    assert helper.status()["failed"]
+
+
 def test_one_worker_never_starts_a_helper(frames, fresh_helper):
     seg = NirSegmenter(scale=SCALE, workers=1)
     seg.segment(frames[0])

@@ -104,9 +104,10 @@ def default_workers() -> int:
 
 def refine_seeds(segmenter, jobs: list[SeedJob], thr: float, floor: float, collect: bool) -> list[list]:
     """``[segmenter._refine(job, thr, floor, collect) for job in jobs]``, on two processes where it pays."""
-    helper = _shared_helper() if segmenter.workers >= 2 and len(jobs) >= MIN_JOBS else None
+    helper = _shared_helper() if segmenter.workers >= 2 and len(jobs) >= MIN_JOBS and _plain(segmenter) else None
     if helper is not None and helper.failed:
         helper.report()                    # once, from this thread
+        helper.close(kill=True)
         helper = None
     if helper is None or not helper.ready() or not helper.lock.acquire(blocking=False):
         return [segmenter._refine(j, thr, floor, collect) for j in jobs]
@@ -114,6 +115,14 @@ def refine_seeds(segmenter, jobs: list[SeedJob], thr: float, floor: float, colle
         return helper.run(segmenter, jobs, thr, floor, collect)
     finally:
         helper.lock.release()
+
+
+def _plain(segmenter) -> bool:
+    """Whether the child's rebuilt segmenter does what `segmenter` does: a `NirSegmenter` itself (no subclass)
+    with no method replaced on the instance (a timing wrapper, a test's patch)."""
+    from .nir import NirSegmenter
+    own = vars(segmenter)
+    return type(segmenter) is NirSegmenter and not any(k in own for k, v in vars(NirSegmenter).items() if callable(v))
 
 
 def job_costs(jobs: list[SeedJob]) -> list[float]:
@@ -149,6 +158,7 @@ class _Helper:
         self._ready = threading.Event()
         self._outbox: queue.Queue = queue.Queue()
         self._run: _Run | None = None      # the frame being shared (answers go to it)
+        self._serial = 0                   # numbers the chunks sent; the child answers with the number
         self._known: set[str] = set()      # segmenter keys the child holds
         self._warned = False
         self.why = ""
@@ -157,11 +167,12 @@ class _Helper:
         root = str(Path(__file__).resolve().parents[2])        # the folder holding the pestloc package
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env["PESTLOC_WORKERS"] = "1"                           # the child starts no helper of its own
-        self._proc = subprocess.Popen([sys.executable, "-m", "pestloc.segmentation.helper"], stdin=subprocess.PIPE,
+        self._proc = subprocess.Popen([sys.executable, "-P", "-m", "pestloc.segmentation.helper"], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+        self.pid = os.getpid()             # a forked copy of this process has no threads for it (`_shared_helper`)
         threading.Thread(target=self._read, name="pestloc-helper-reader", daemon=True).start()
-        threading.Thread(target=self._write, name="pestloc-helper-writer", daemon=True).start()
-        atexit.register(self.close)
+        self._writer = threading.Thread(target=self._write, name="pestloc-helper-writer", daemon=True)
+        self._writer.start()
 
     # the threads: neither holds a run's lock while it waits on a pipe
     def _read(self) -> None:
@@ -170,25 +181,38 @@ class _Helper:
                 msg = pickle.load(self._proc.stdout)
                 if msg == "ready":
                     self._ready.set()
-                elif self._run is not None:
-                    self._run.answered(*msg)
+                    continue
+                run = self._run
+                if run is not None:
+                    run.answered(*msg)
         except Exception:                  # EOF: the child has gone
             self.fail("stopped" if self._ready.is_set() else "could not start")
-            if self._run is not None:
-                self._run.answered("dead", None)
+            self._ready.set()              # `wait_until_ready` returns (False: `failed`)
+            run = self._run
+            if run is not None:
+                run.answered(None, "dead", None)
 
     def _write(self) -> None:
         while True:
             msg = self._outbox.get()
-            if msg is None:
+            if msg is None:                # `close`: the child reads EOF and returns
+                try:
+                    self._proc.stdin.close()
+                except OSError:
+                    pass
                 return
             try:
                 pickle.dump(msg, self._proc.stdin, protocol=_PROTOCOL)
                 self._proc.stdin.flush()
             except (OSError, ValueError):
                 self.fail("could not be reached")
-                if self._run is not None:
-                    self._run.answered("dead", None)
+                run = self._run
+                if run is not None:
+                    run.answered(None, "dead", None)
+                try:
+                    self._proc.stdin.close()
+                except (OSError, ValueError):
+                    pass
                 return
 
     def ready(self) -> bool:
@@ -201,8 +225,10 @@ class _Helper:
 
     def report(self) -> None:
         """One warning (the first time) that the child has failed, and why."""
-        if self.failed and not self._warned:
-            self._warned = True
+        with _HELPER_LOCK:
+            first = self.failed and not self._warned
+            self._warned = self._warned or first
+        if first:
             warnings.warn(f"pestloc: the segmentation helper process {self.why}; refining in one process "
                           "from now on", RuntimeWarning, stacklevel=3)
 
@@ -212,28 +238,39 @@ class _Helper:
         self._run = run
         try:
             out = run.go()
+        except BaseException:              # an interrupted frame: its chunks' answers must not reach the next
+            self.fail("was interrupted")
+            self.close(kill=True)
+            raise
         finally:
             self._run = None
         if run.sent_any:
             self._known.add(key)
         return out
 
-    def send(self, msg) -> None:
-        self._outbox.put(msg)
+    def send(self, msg) -> int:
+        """Queue a ``refine`` message for the child; returns its number (the child's answer carries it)."""
+        self._serial += 1
+        self._outbox.put((self._serial, *msg))
+        return self._serial
 
     def close(self, kill: bool = False) -> None:
-        """End the child (its stdin closed: it returns; or killed) and its threads, and close the pipes."""
+        """End the child (the writer closes its stdin: it returns; or killed) and the threads, close the pipes."""
         proc = self._proc
-        self._outbox.put(None)
-        try:
+        if proc.poll() is None or not proc.stdin.closed:
             if kill:
                 proc.kill()
-            proc.wait(timeout=2) if kill else None
-            proc.stdin.close()
-            proc.wait(timeout=2)
-        except Exception:
-            proc.kill()
-            proc.wait()
+            self._outbox.put(None)
+            if not self._writer.is_alive():
+                try:
+                    proc.stdin.close()
+                except OSError:
+                    pass
+            try:
+                proc.wait(timeout=2)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
         try:
             proc.stdout.close()
         except Exception:
@@ -258,7 +295,7 @@ class _Run:
         self.cost = job_costs(jobs)
         self.pending = deque(sorted(range(len(jobs)), key=lambda i: -self.cost[i]))
         self.out: list[Any] = [None] * len(jobs)
-        self.sent: deque[list[int]] = deque()
+        self.sent: deque[tuple[int, list[int]]] = deque()       # (message number, chunk), in order
         self.sent_any = False
         self.failure: str | None = None
         self.cond = threading.Condition()
@@ -267,18 +304,21 @@ class _Run:
         chunk = take_chunk(self.pending, self.cost, budget)
         if not chunk:
             return
-        self.helper.send(("refine", self.key, None if self.sent_any else self.blob,
-                          [self.jobs[i] for i in chunk], *self.args))
+        n = self.helper.send(("refine", self.key, None if self.sent_any else self.blob,
+                              [self.jobs[i] for i in chunk], *self.args))
         self.sent_any = True
-        self.sent.append(chunk)
+        self.sent.append((n, chunk))
 
-    def answered(self, status: str, answer) -> None:
-        """An answer of the child (reader thread): ``("ok", results)``, ``("error", text)`` or ``("dead", None)``."""
+    def answered(self, number: int | None, status: str, answer) -> None:
+        """An answer of the child (reader thread), to message `number`: ``"ok"`` with the results, ``"error"``
+        with a text; or ``(None, "dead", None)``: the child has gone. Answers to other frames are ignored."""
         with self.cond:
-            if not self.sent:
+            if not self.sent or number is not None and number != self.sent[0][0]:
                 return
+            if status == "ok" and len(answer) != len(self.sent[0][1]):
+                status, answer = "error", f"{len(answer)} answers to {len(self.sent[0][1])} jobs"
             if status == "ok":
-                chunk = self.sent.popleft()
+                _, chunk = self.sent.popleft()
                 for i, found in zip(chunk, answer):
                     self.out[i] = found
                 self.helper.jobs_done += len(chunk)
@@ -291,7 +331,7 @@ class _Run:
             self.cond.notify_all()
 
     def _take_back(self) -> None:                             # with `cond` held
-        for chunk in self.sent:
+        for _, chunk in self.sent:
             self.pending.extend(chunk)
         self.sent.clear()
 
@@ -326,11 +366,11 @@ _HELPER: _Helper | None = None
 _HELPER_LOCK = threading.Lock()
 
 
-def _shared_helper() -> _Helper | None:
-    """This process's helper, started on first use; None once it has failed."""
+def _shared_helper() -> _Helper | _Failed:
+    """This process's helper, started on first use (and anew in a forked copy of the process)."""
     global _HELPER
     with _HELPER_LOCK:
-        if _HELPER is None:
+        if _HELPER is None or getattr(_HELPER, "pid", os.getpid()) != os.getpid():
             try:
                 _HELPER = _Helper()
             except OSError as e:
@@ -353,6 +393,13 @@ def shutdown() -> None:
     with _HELPER_LOCK:
         h, _HELPER = _HELPER, None
     if isinstance(h, _Helper):
+        h.close()
+
+
+@atexit.register
+def _close_at_exit() -> None:
+    h = _HELPER
+    if isinstance(h, _Helper) and h.pid == os.getpid():
         h.close()
 
 
@@ -402,7 +449,7 @@ def _serve() -> None:
             msg = pickle.load(stdin)
         except EOFError:
             return                        # the parent has gone
-        _, key, blob, jobs, thr, floor, collect = msg
+        number, _, key, blob, jobs, thr, floor, collect = msg
         try:
             if blob is not None:
                 config, keep_all = pickle.loads(blob)
@@ -411,7 +458,7 @@ def _serve() -> None:
             reply = ("ok", [seg._refine(j, thr, floor, collect) for j in jobs])
         except Exception as e:            # the parent redoes the share and reports it
             reply = ("error", f"{type(e).__name__}: {e}")
-        pickle.dump(reply, stdout, protocol=_PROTOCOL)
+        pickle.dump((number, *reply), stdout, protocol=_PROTOCOL)
         stdout.flush()
 
 
