@@ -21,11 +21,16 @@ scores are the same as one process makes (tested).
   of them at a time and is sent the next as soon as it answers one (by the
   thread that reads its answers), while this process takes one seed after
   another from the same queue.
+- Only a plain `NirSegmenter` is shared (the child rebuilds one from its
+  config): a subclass, or an instance with a method replaced, runs in one
+  process. A forked copy of the process starts its own helper.
 - ``PESTLOC_WORKERS=1`` in the environment (or ``workers=1`` for one
   segmenter) runs everything in one process. If the helper fails (it
   cannot start, it dies, it answers with an error or not within
-  `TIMEOUT_S`), its share is refined locally, a warning says so once, and
-  the process goes on without a helper.
+  `TIMEOUT_S`, or a frame is interrupted here), its share is refined
+  locally, a warning says so once, and the process goes on without a
+  helper. Each chunk is numbered and its answer carries the number, so no
+  answer lands in another frame.
 
 The benchmark (``pestloc bench``, ``benchmarks/bench_nir_speed.py``) gives the
 time with and without it.
