@@ -12,7 +12,7 @@ plain-Otsu baseline (`OtsuSegmenter`: blur, global Otsu, components, instances)
 measured in the same run, and the bare reference ``otsu-cc`` (the same
 blur, threshold and ``connectedComponentsWithStats``, without building
 instances) with the ratio to it; ``nir-1proc`` is `nir` in one process
-(``workers=1``: no helper process, `pestloc.segmentation.helper`), with the
+(``workers=1``: no helper process, `pestloc.helper`), with the
 ratio of `nir` to it. ``--compare-nir`` also times another version of the
 nir module (e.g. a copy of the old one).
 
@@ -149,7 +149,7 @@ def main() -> None:
         mods["nir-cmp"] = _load("pestloc.segmentation._nir_speed_cmp", args.compare_nir)
     segs = {name: m.NirSegmenter(scale=scale) for name, m in mods.items()}
     segs["nir-1proc"] = _one_process(nir, scale)
-    from pestloc.segmentation import helper
+    from pestloc import helper
     helper.wait_until_ready()
     segs["otsu"] = nir.OtsuSegmenter()
     segs["otsu-cc"] = _OtsuComponents()
@@ -190,7 +190,7 @@ def _time_locate(scenes, scale, repeats: int) -> None:
     from pestloc.segmentation.nir import NirConfig, NirSegmenter
     rig = StereoRig.from_calibration(scenes[0].calib)
     locs = {"nir": Locator(rig, segmenter=NirSegmenter(scale=scale)),
-            "nir, one process": Locator(rig, segmenter=NirSegmenter(scale=scale, workers=1)),
+            "nir, one process": Locator(rig, segmenter=NirSegmenter(scale=scale, workers=1), workers=1),
             "nir, no shadow trim": Locator(rig, segmenter=NirSegmenter(NirConfig(shadow_trim=None), scale=scale))}
     total, seg = defaultdict(list), defaultdict(list)
     for loc in locs.values():

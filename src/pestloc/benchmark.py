@@ -276,7 +276,8 @@ def _accuracy_block(rep: dict) -> dict[str, Any]:
                            for p in rep["per_target"] if p["match"] == "tp"]}
 
 
-ONE_PROCESS = "nir, one process"      # `run_segmenter`'s name for `nir` without its helper process (`workers=1`)
+ONE_PROCESS = "nir, one process"      # `run_segmenter`'s name for `nir` and the locator without the helper
+                                      # process (`workers=1`)
 
 
 def _locator(calib: StereoCalibration, segmenter="nir", config: LocatorConfig = LocatorConfig()) -> Locator:
@@ -284,6 +285,7 @@ def _locator(calib: StereoCalibration, segmenter="nir", config: LocatorConfig = 
         from .segmentation.base import ScaleHint
         from .segmentation.nir import NirSegmenter
         segmenter = NirSegmenter(scale=ScaleHint(calib.left.fx, config.depth_range_mm), workers=1)
+        return Locator(StereoRig.from_calibration(calib, warn=False), segmenter=segmenter, config=config, workers=1)
     return Locator(StereoRig.from_calibration(calib, warn=False), segmenter=segmenter, config=config)
 
 
@@ -305,8 +307,8 @@ def run_segmenter(scenes: list[BenchScene], cfg: BenchConfig, segmenter: str = "
     if memo is not None and key in memo:
         return memo[key]
     runs, dets = [], []
-    if not gt_masks and segmenter in ("nir", "nir-learned", "nir-thresholds", "maskrcnn"):
-        from .segmentation.helper import wait_until_ready
+    if segmenter != ONE_PROCESS:
+        from .helper import wait_until_ready
         wait_until_ready()                 # timed runs all share the frame with the helper (if it can run)
     label = "ground-truth masks" if gt_masks else f"{segmenter} segmenter"
     with progress(f"locate: {label}", len(scenes)) as advance:
@@ -730,7 +732,7 @@ def run_benchmark(cfg: BenchConfig, cache: SceneCache, *, sections=SECTIONS, pro
     if "rig" in sections:
         rep["rig"] = bench_rig(cache, cfg, scaling=rep.get("scaling"), progress=progress)
     rep["machine"]["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    from .segmentation.helper import status
+    from .helper import status
     rep["machine"]["helper"] = status()
     rep["scenes_rendered"] = cache.rendered
     rep["wall_s"] = time.perf_counter() - t0

@@ -33,6 +33,8 @@ from numpy.typing import NDArray
 
 from .end_checks import body_goes_on
 from .errors import InputError
+from .helper import default_workers
+from .match_jobs import MatchJob, match_targets
 from .matching import MatchConfig, match_centroids
 from .rectification import StereoRig
 from .roi_matching import RoiMatcher
@@ -187,10 +189,19 @@ class Locator:
     config : LocatorConfig
     robot_from_camera : (4, 4) ndarray, optional
         Rigid transform (mm) from the left camera frame to the robot's.
+    workers : int, optional
+        Processes that match and triangulate a frame's targets: 2 shares
+        them with the helper process on a second core (`pestloc.helper`,
+        `pestloc.match_jobs`; the same result), 1 keeps them in this one.
+        Default: ``PESTLOC_WORKERS``, else 2 on a machine with two or more
+        CPUs. (A `nir` segmenter has its own ``workers``.)
     """
 
     def __init__(self, rig: StereoRig, *, segmenter: str | Segmenter = "nir",
-                 config: LocatorConfig = LocatorConfig(), robot_from_camera=None) -> None:
+                 config: LocatorConfig = LocatorConfig(), robot_from_camera=None, workers: int | None = None) -> None:
+        if workers is not None and not (isinstance(workers, (int, np.integer)) and workers >= 1):
+            raise ValueError(f"`workers` must be a whole number >= 1, got {workers!r}")
+        self.workers = default_workers() if workers is None else int(workers)
         self.rig = rig
         self.config = config
         if isinstance(segmenter, str):
@@ -303,12 +314,21 @@ class Locator:
             p2d = sp.point_xy + off
             tgt.body_width_px = float(sp.body_width_px)
             tgt.path_xy = sp.path_xy + off if sp.path_xy is not None and len(sp.path_xy) else None
-            self._match_target(tgt, grey_l, grey_r, p2d, sp, timings, row_offsets)
-            if tgt.xyz_mm is not None and "hole" in tgt.flags:
-                rejected.append(inst)
-                continue
-            tgt.id = len(targets) + 1
-            targets.append(tgt)
+            prep = self._match_prepare(tgt, grey_l, grey_r, p2d, timings)
+            targets.append(MatchJob(tgt, prep, p2d, sp))
+        # each target's matching and triangulation, on two processes where it pays (`match_jobs`)
+        done = match_targets(self, [j for j in targets if isinstance(j, MatchJob)], grey_l, grey_r, timings)
+        matched, targets = targets, []
+        for item in matched:
+            if isinstance(item, MatchJob):
+                tgt, offsets = done.pop(0)
+                row_offsets += offsets
+                if tgt.xyz_mm is not None and "hole" in tgt.flags:
+                    rejected.append(tgt.instance)
+                    continue
+                item = tgt
+            item.id = len(targets) + 1
+            targets.append(item)
 
         warnings = []
         if len(row_offsets) and float(np.median(np.abs(row_offsets))) > cfg.drift_threshold_px:
@@ -428,6 +448,17 @@ class Locator:
         return win | 1
 
     def _match_target(self, tgt: Target, grey_l, grey_r, p2d, sp, timings, row_offsets) -> None:
+        """Match and triangulate one target (`_match_prepare`, then `_match_finish`)."""
+        prep = self._match_prepare(tgt, grey_l, grey_r, p2d, timings)
+        self._match_finish(tgt, prep, p2d, sp, grey_l, grey_r, timings, row_offsets)
+
+    def _match_prepare(self, tgt: Target, grey_l, grey_r, p2d, timings) -> tuple:
+        """The sample points of a target and the rectified crops of both images that its matches use.
+
+        Returns ``(win, use_path, s_path, s_samp, pts_rect, roi)`` for `_match_finish`, which reads
+        the images only through `roi` (it makes a new crop only for points outside it, which the
+        crop's margins are made to prevent).
+        """
         rig, cfg = self.rig, self.config
         win = self._window_for(tgt.body_width_px)
         path = tgt.path_xy
@@ -448,7 +479,13 @@ class Locator:
         extra = tgt.body_width_px * 0.5 + win * 0.5 + 4 if cfg.hole_check else 0.0
         roi = self.matcher.roi(grey_l, grey_r, pts_rect, win, row_search_px=cfg.row_search_px, extra_px=extra)
         timings["rectify"] += _ms(t)
+        return win, use_path, s_path, s_samp, pts_rect, roi
 
+    def _match_finish(self, tgt: Target, prep: tuple, p2d, sp, grey_l, grey_r, timings, row_offsets) -> None:
+        """Match a prepared target (`_match_prepare`) and triangulate it: its 3D point, flags and fire decision."""
+        rig, cfg = self.rig, self.config
+        win, use_path, s_path, s_samp, pts_rect, roi = prep
+        path = tgt.path_xy
         t = time.perf_counter()
         res, d, valid, sig, is_core, whole = self._match_samples(tgt, grey_l, grey_r, pts_rect, win, roi)
         if self._search_range(tgt) is not None and (
@@ -849,7 +886,7 @@ class Locator:
         n = np.array([-t[1], t[0]])
         off = tgt.body_width_px * 0.5 + win * 0.5 + 3
         probes = np.array([p2d + n * off, p2d - n * off])
-        H, W = grey_l.shape
+        W, H = self.rig.image_size_wh
         inside = (probes[:, 0] >= 0) & (probes[:, 0] < W) & (probes[:, 1] >= 0) & (probes[:, 1] < H)
         probes = probes[inside]
         if len(probes) == 0:

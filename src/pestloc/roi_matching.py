@@ -210,6 +210,13 @@ class RoiWindow:
         self._along: dict = {}
         self._masks: dict = {}
 
+    def __getstate__(self) -> dict:
+        """Pickled without its matcher (whose maps are the size of the images) and its caches (keyed by
+        object id); the receiver sets ``matcher`` to its own, equal one (`pestloc.match_jobs`)."""
+        state = dict(self.__dict__)
+        state.update(matcher=None, _along={}, _masks={})
+        return state
+
     def contains(self, bounds) -> bool:
         x0, y0, x1, y1 = bounds
         return self.x0 <= x0 and self.y0 <= y0 and x1 <= self.x0 + self.w and y1 <= self.y0 + self.h

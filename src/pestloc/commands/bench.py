@@ -34,6 +34,12 @@ def _mmm(s: dict, nd: int = 1) -> str:
     return "–" if s.get("median") is None else f"{s['median']:.{nd}f} [{s['min']:.{nd}f}–{s['max']:.{nd}f}]"
 
 
+def _kinds(hp: dict) -> str:
+    """``"612 seeds, 40 targets"`` from the helper's status."""
+    k = hp.get("jobs_by_kind") or {}
+    return ", ".join(f"{k[n]} {w}" for n, w in (("refine", "seeds"), ("match", "targets")) if k.get(n))
+
+
 def _ratio(a: dict, b: dict) -> str:
     """Median of `a` over median of `b` (``0.70x``); – where either is missing or `b` is 0."""
     if a.get("median") is None or not b.get("median"):
@@ -80,11 +86,13 @@ def to_markdown(rep: dict) -> str:
                     + ["ground-truth masks (no segmentation)"], rows)
         hp = m.get("helper") or {}
         L += ["`total` excludes `decode` (cv2.imdecode of both PNGs). `rectify` is the point rectification; "
-              "the ROI remaps are inside `match`. The NIR pipeline refines its candidates in two processes "
-              "(`pestloc.segmentation.helper`: " + (f"the helper refined {hp['jobs']} seeds in this run"
-                                                     if hp.get("jobs") else "**not used in this run**")
-              + "); `NIR, one process` is the same with `workers=1` (the same targets), and `ratio` the NIR "
-              "pipeline's median over it.", ""]
+              "the ROI remaps are inside `match`. The pipelines share each frame's `nir` candidates and "
+              "targets with a helper process on the second core (`pestloc.helper`: "
+              + (f"it did {hp['jobs']} jobs in this run, {_kinds(hp)}" if hp.get("jobs") else
+                 "**not used in this run**")
+              + "); `NIR, one process` is the NIR pipeline with `workers=1` (the same targets), and `ratio` the "
+              "NIR pipeline's median over it. With the helper, `match` and `triangulate` are the wall time of "
+              "the matching, split between the two in proportion to their time in the jobs.", ""]
         L += ["### Accuracy (mm, matched targets; strike hit = 3D error within 1.4 mm)", ""]
         rows = []
         for k, v in st["accuracy"].items():

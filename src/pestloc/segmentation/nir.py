@@ -78,7 +78,8 @@ from .bands import band_features
 from .base import ScaleHint, instances_from_labels, to_grey
 from .ends import grow_cut_ends
 from .crossing import CrossingConfig, split_crossing
-from .helper import SeedJob, default_workers, refine_seeds
+from ..helper import default_workers
+from .seed_jobs import SeedJob, refine_seeds
 from .shadow import ShadowTrimConfig, trim_cast_shadow
 
 
@@ -232,7 +233,7 @@ class NirSegmenter:
         `last_features` lists their features, ``"ok"`` tells acceptance.
     workers : int, optional
         Processes that refine a frame's candidates: 2 shares them with a
-        helper process on a second core (`pestloc.segmentation.helper`; the
+        helper process on a second core (`pestloc.helper`; the
         same result), 1 keeps them in this one. Default: ``PESTLOC_WORKERS``,
         else 2 on a machine with two or more CPUs.
 

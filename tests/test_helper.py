@@ -1,11 +1,18 @@
-"""The helper process of `nir` (`pestloc.segmentation.helper`): the same result as one process, and a safe fallback."""
+"""The helper process (`pestloc.helper`): `nir`'s seeds and the locator's targets give the result of one process,
+and every failure falls back safely."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from pestloc.segmentation import helper
+import json
+
+from pestloc import helper, match_jobs
+from pestloc.pipeline import Locator
+from pestloc.rectification import StereoRig
+from pestloc.results import to_result_dict
+from pestloc.segmentation import seed_jobs
 from pestloc.segmentation.base import ScaleHint
 from pestloc.segmentation.nir import NirSegmenter
 from pestloc.synthetic import PRESETS, default_calibration, make_scene
@@ -17,7 +24,7 @@ ROI = (768, 512, 1536, 1024)
 
 @pytest.fixture(scope="module")
 def frames():
-    """Scenes with many seeds: distractors, shadows and several larvae (>= `helper.MIN_JOBS` seeds each)."""
+    """Scenes with many seeds: distractors, shadows and several larvae (>= `seed_jobs.MIN_JOBS` seeds each)."""
     return [make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=s, n_larvae=5, right=False).left
             for s in (0, 1)]
 
@@ -50,7 +57,7 @@ def test_candidates_with_keep_all_are_the_same_too(frames, fresh_helper):
     two = NirSegmenter(scale=SCALE, workers=2, keep_all=True)
     assert helper.wait_until_ready()
     a, b = one.candidates(frames[0]), two.candidates(frames[0])
-    assert len(a) == len(b) > helper.MIN_JOBS
+    assert len(a) == len(b) > seed_jobs.MIN_JOBS
     for (ia, fa), (ib, fb) in zip(a, b):
         assert ia.offset_xy == ib.offset_xy and np.array_equal(ia.mask, ib.mask)
         assert {k: v for k, v in fa.items() if k != "shadow_trim"} == {k: v for k, v in fb.items()
@@ -92,10 +99,10 @@ def test_only_a_plain_segmenter_is_shared(fresh_helper):
     class Sub(NirSegmenter):
         pass
     seg = NirSegmenter(scale=SCALE, workers=2)
-    assert helper._plain(seg) and not helper._plain(Sub(scale=SCALE))
-    assert helper._plain(NirSegmenter(scale=SCALE, workers=2, config=None))
+    assert seed_jobs._plain(seg) and not seed_jobs._plain(Sub(scale=SCALE))
+    assert seed_jobs._plain(NirSegmenter(scale=SCALE, workers=2, config=None))
     seg._pieces = lambda *a, **k: []                             # a patched instance keeps its work here
-    assert not helper._plain(seg)
+    assert not seed_jobs._plain(seg)
 
 
 def test_a_child_that_cannot_start_is_reported_without_waiting(fresh_helper, monkeypatch):
@@ -131,9 +138,9 @@ def test_bad_workers_are_refused(monkeypatch, value):
 
 def test_jobs_are_taken_costliest_first_and_every_one_once():
     rng = np.random.default_rng(0)
-    jobs = [helper.SeedJob((0, 0, 1, 1), None, 0.0, (0, 0), np.zeros((int(h), int(w)), np.uint8), (0, 0), None)
+    jobs = [seed_jobs.SeedJob((0, 0, 1, 1), None, 0.0, (0, 0), np.zeros((int(h), int(w)), np.uint8), (0, 0), None)
             for h, w in rng.integers(5, 200, size=(30, 2))]
-    cost = helper.job_costs(jobs)
+    cost = seed_jobs.job_costs(jobs)
     from collections import deque
     pending = deque(sorted(range(len(jobs)), key=lambda i: -cost[i]))
     taken = []
@@ -143,3 +150,69 @@ def test_jobs_are_taken_costliest_first_and_every_one_once():
         taken += chunk
     assert sorted(taken) == list(range(len(jobs)))
     assert [cost[i] for i in taken] == sorted(cost, reverse=True)
+
+
+# ------------------------------------------------------------------ the locator's targets
+def _located(loc, sc) -> str:
+    r = to_result_dict(loc.locate(sc.left, sc.right))
+    r.pop("timings_ms")
+    return json.dumps(r, sort_keys=True, default=str)
+
+
+@pytest.mark.parametrize("vertical", [False, True])
+def test_targets_matched_in_two_processes_are_those_of_one(vertical, fresh_helper):
+    calib = default_calibration(rng=0, vertical=vertical)
+    scenes = [make_scene(PRESETS["default"], calib=calib, roi=ROI, rng=s, n_larvae=6) for s in (3, 4)]
+    rig = StereoRig.from_calibration(scenes[0].calib, warn=False)
+    one = Locator(rig, segmenter=NirSegmenter(scale=SCALE, workers=1), workers=1)
+    two = Locator(rig, workers=2)
+    assert helper.wait_until_ready()
+    for sc in scenes:
+        assert _located(two, sc) == _located(one, sc)
+    assert helper.status()["jobs_by_kind"].get("match", 0) >= 2
+    det = two.locate(scenes[0].left, scenes[0].right)
+    t = det.timings_ms                                   # the shared stages are wall time: they fit in the total
+    assert sum(t[k] for k in ("rectify", "segment", "strike", "match", "triangulate")) <= t["total"] * 1.001
+
+
+def test_a_target_the_child_cannot_finish_is_finished_here(fresh_helper):
+    sc = make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=3, n_larvae=6)
+    rig = StereoRig.from_calibration(sc.calib, warn=False)
+    loc = Locator(rig, workers=2)
+    jobs = []
+    real = match_jobs.match_targets
+    match_jobs_spy = lambda locator, js, *a: jobs.extend(js) or real(locator, js, *a)   # noqa: E731
+    import pestloc.pipeline as pipeline
+    pipeline.match_targets = match_jobs_spy
+    try:
+        loc.locate(sc.left, sc.right)
+    finally:
+        pipeline.match_targets = real
+    assert len(jobs) >= 2
+    # a crop too small for its matches: the child, without the images, answers None for it
+    import pickle
+    bad = pickle.loads(pickle.dumps(jobs[0]))
+    roi = bad.prep[-1]
+    roi.x0 += 100000                     # no match fits in it: each makes a new crop (from the images)
+    roi.h *= 50                          # and it looks the costliest job: the child gets it first
+    state: dict = {}
+    key, blob = match_jobs._owner(loc)
+    assert match_jobs.serve(state, key, blob, [pickle.loads(pickle.dumps(bad))]) == [None]
+    # through the helper, that job is done here (its matches make a new crop from the images)
+    assert helper.wait_until_ready()
+    fresh = [pickle.loads(pickle.dumps(j)) for j in (bad, *jobs[1:])]
+    for j in fresh:
+        j.prep[-1].matcher = loc.matcher
+    got = match_jobs.match_targets(loc, fresh, sc.left, sc.right, dict.fromkeys(match_jobs.STAGES, 0.0))
+    assert helper.status()["jobs_back"] == 1
+    ref = [pickle.loads(pickle.dumps(j)) for j in (bad, *jobs[1:])]
+    for j in ref:
+        j.prep[-1].matcher = loc.matcher
+    loc.workers = 1
+    want = match_jobs.match_targets(loc, ref, sc.left, sc.right, dict.fromkeys(match_jobs.STAGES, 0.0))
+    assert [json.dumps(to_result_dict_target(t), default=str) for t, _ in got] == [
+        json.dumps(to_result_dict_target(t), default=str) for t, _ in want]
+
+
+def to_result_dict_target(tgt) -> dict:
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in vars(tgt).items() if k != "instance"}

@@ -1,38 +1,39 @@
-"""A helper process that refines part of a frame's `nir` candidates on a second core.
+"""A helper process on the second core: it takes part of a frame's per-candidate work.
 
-Most of `NirSegmenter`'s time goes to its candidates, one after another:
-each low-res seed is cut out at full resolution, split, measured and scored
-(`NirSegmenter._refine`). That work is small NumPy and OpenCV calls under
-Python's global lock, so threads do not run it in parallel (two threads
-gained about 10 %); a second process does. `refine_seeds` sends a share of a
-frame's seeds to one helper process and refines the rest itself; the
-results come back in the seeds' order, so the instances, their features and
-scores are the same as one process makes (tested).
+Two stages of a frame spend their time on many small, independent jobs:
+`nir` refines each low-res seed at full resolution
+(`pestloc.segmentation.seed_jobs`), and the `Locator` matches and
+triangulates each target (`pestloc.match_jobs`). Each job is small NumPy and
+OpenCV calls under Python's global lock, so threads do not run them in
+parallel (two threads gained about 10 % on `nir`); a second process does.
+`run_shared` sends part of a list of jobs to one child process and does the
+rest itself; the results come back in the jobs' order, so the outcome is
+the same as one process makes (tested).
 
-- The helper is one ``python -m pestloc.segmentation.helper`` child per
-  Python process, shared by every segmenter, started on the first frame
-  with enough seeds (`MIN_JOBS`). It takes work once it has started
-  (about a second); frames before that run in one process.
-- A seed travels as a `SeedJob`: its low-res box and mask and the windows
-  of the frame that its refinement reads (a few tens of kB), pickled over
-  the child's stdin; the answers come back over its stdout.
-- The work is shared out as it goes: the seeds wait costliest first (an
-  estimate: the window's area plus a constant); the child holds two chunks
-  of them at a time and is sent the next as soon as it answers one (by the
-  thread that reads its answers), while this process takes one seed after
-  another from the same queue.
-- Only a plain `NirSegmenter` is shared (the child rebuilds one from its
-  config): a subclass, or an instance with a method replaced, runs in one
-  process. A forked copy of the process starts its own helper.
+- The child is one ``python -P -m pestloc.helper`` per Python process,
+  shared by every segmenter and locator, started on the first frame with
+  enough jobs. It takes work once it has started (about a second); frames
+  before that run in one process.
+- A job travels pickled over the child's stdin with what it reads (a seed
+  and its windows of the frame, a target and its rectified crops); the
+  answers come back over its stdout. The objects that do the work (a
+  segmenter, a locator) are rebuilt in the child from their configuration,
+  sent once (`owner_key`).
+- The work is shared out as it goes: the jobs wait costliest first (each
+  kind estimates its jobs' cost); the child holds two chunks of them at a
+  time and is sent the next as soon as it answers one (by the thread that
+  reads its answers), while this process takes one job after another from
+  the same queue. A job the child cannot do (an answer of None) is done
+  here.
 - ``PESTLOC_WORKERS=1`` in the environment (or ``workers=1`` for one
-  segmenter) runs everything in one process. If the helper fails (it
-  cannot start, it dies, it answers with an error or not within
-  `TIMEOUT_S`, or a frame is interrupted here), its share is refined
-  locally, a warning says so once, and the process goes on without a
-  helper. Each chunk is numbered and its answer carries the number, so no
-  answer lands in another frame.
+  segmenter or locator) runs everything in one process. If the helper fails
+  (it cannot start, it dies, it answers with an error or not within
+  `TIMEOUT_S`, or a frame is interrupted here), its share is done locally,
+  a warning says so once, and the process goes on without a helper. Each
+  chunk is numbered and its answer carries the number, so no answer lands
+  in another frame. A forked copy of the process starts its own helper.
 
-The benchmark (``pestloc bench``, ``benchmarks/bench_nir_speed.py``) gives the
+The benchmarks (``pestloc bench``, ``benchmarks/bench_nir_speed.py``) give the
 time with and without it.
 """
 
@@ -49,48 +50,14 @@ import threading
 import warnings
 from collections import deque
 from pathlib import Path
-from typing import Any, NamedTuple
+from importlib import import_module
+from typing import Any, Callable
 
-import numpy as np
-from numpy.typing import NDArray
-
-MIN_JOBS = 4            # fewer seeds than this: not worth the transfer
 TIMEOUT_S = 30.0        # an answer later than this: the helper is given up
-JOB_OVERHEAD = 12000.0  # px² added to each job's window area in its cost estimate (~1 ms of work)
 DEPTH = 2               # chunks the child holds at a time
 FIRST_CHUNK = 0.2       # the child's first chunks: this share of the frame's estimated cost each
 NEXT_CHUNK = 0.2        # each later one: this share of the cost still waiting
 _PROTOCOL = 5
-
-
-class SeedJob(NamedTuple):
-    """One low-res seed of `NirSegmenter` and the pixels its refinement reads.
-
-    Attributes
-    ----------
-    box : (int, int, int, int)
-        The seed's ``(x, y, w, h)`` in the low-res frame.
-    seed_lr : (h, w) ndarray of bool
-        Its mask in that box.
-    t_min : float
-        The darkness that split it off a bigger component (0: none).
-    xy : (int, int)
-        Full-resolution ``(x, y)`` of the window `grey`.
-    grey : ndarray of uint8
-        The grey frame's window around the seed.
-    xy_lowres : (int, int)
-        Low-res ``(x, y)`` of the window `bg`.
-    bg : ndarray of uint8
-        The low-res background (closing) window covering `grey`.
-    """
-
-    box: tuple[int, int, int, int]
-    seed_lr: NDArray[np.bool_]
-    t_min: float
-    xy: tuple[int, int]
-    grey: NDArray[np.uint8]
-    xy_lowres: tuple[int, int]
-    bg: NDArray[np.uint8]
 
 
 def default_workers() -> int:
@@ -107,32 +74,47 @@ def default_workers() -> int:
     return 2 if (os.cpu_count() or 1) >= 2 else 1
 
 
-def refine_seeds(segmenter, jobs: list[SeedJob], thr: float, floor: float, collect: bool) -> list[list]:
-    """``[segmenter._refine(job, thr, floor, collect) for job in jobs]``, on two processes where it pays."""
-    helper = _shared_helper() if segmenter.workers >= 2 and len(jobs) >= MIN_JOBS and _plain(segmenter) else None
+# the job kinds: kind -> "module:function" that the child runs on a chunk (`_serve`)
+HANDLERS = {"refine": "pestloc.segmentation.seed_jobs:serve",
+            "match": "pestloc.match_jobs:serve"}
+
+
+def run_shared(kind: str, owner_key: tuple[str, bytes], jobs: list, costs: list[float],
+               local: Callable[[int], Any], args: tuple = (), *, workers: int = 2, min_jobs: int = 2) -> list:
+    """``[local(i) for i in range(len(jobs))]``, part of it done by the child where it pays.
+
+    Parameters
+    ----------
+    kind : str
+        A key of `HANDLERS`: the child runs ``handler(state, key, blob, chunk, *args)`` on its chunks and
+        answers one result per job (None: do it here).
+    owner_key : (str, bytes)
+        A digest of what the handler needs to rebuild the object doing the work, and those bytes (sent
+        the first time the child sees the digest).
+    jobs : list
+        Picklable jobs; `local(i)` does job i here, with the same result.
+    costs : list of float
+        An estimate of each job's cost (only the order and the ratios matter).
+    workers, min_jobs : int
+        One worker, or fewer jobs than `min_jobs`: everything here.
+    """
+    helper = _shared_helper() if workers >= 2 and len(jobs) >= max(min_jobs, 1) else None
     if helper is not None and helper.failed:
         helper.report()                    # once, from this thread
         helper.close(kill=True)
         helper = None
     if helper is None or not helper.ready() or not helper.lock.acquire(blocking=False):
-        return [segmenter._refine(j, thr, floor, collect) for j in jobs]
+        return [local(i) for i in range(len(jobs))]
     try:
-        return helper.run(segmenter, jobs, thr, floor, collect)
+        return helper.run(kind, owner_key, jobs, costs, local, args)
     finally:
         helper.lock.release()
 
 
-def _plain(segmenter) -> bool:
-    """Whether the child's rebuilt segmenter does what `segmenter` does: a `NirSegmenter` itself (no subclass)
-    with no method replaced on the instance (a timing wrapper, a test's patch)."""
-    from .nir import NirSegmenter
-    own = vars(segmenter)
-    return type(segmenter) is NirSegmenter and not any(k in own for k, v in vars(NirSegmenter).items() if callable(v))
-
-
-def job_costs(jobs: list[SeedJob]) -> list[float]:
-    """Estimated cost of each job: its full-resolution window's area plus `JOB_OVERHEAD` (a fit to timings)."""
-    return [float(j.grey.shape[0] * j.grey.shape[1]) + JOB_OVERHEAD for j in jobs]
+def owner_key(obj) -> tuple[str, bytes]:
+    """``(digest, pickled obj)`` for `run_shared`."""
+    blob = pickle.dumps(obj, protocol=_PROTOCOL)
+    return hashlib.sha1(blob).hexdigest(), blob
 
 
 def take_chunk(pending: deque, cost: list[float], budget: float) -> list[int]:
@@ -164,15 +146,16 @@ class _Helper:
         self._outbox: queue.Queue = queue.Queue()
         self._run: _Run | None = None      # the frame being shared (answers go to it)
         self._serial = 0                   # numbers the chunks sent; the child answers with the number
-        self._known: set[str] = set()      # segmenter keys the child holds
+        self._known: set[str] = set()      # owner keys the child holds
         self._warned = False
         self.why = ""
-        self.jobs_done = 0                 # seeds refined by the child
+        self.jobs_done: dict[str, int] = {}   # jobs done by the child, per kind
+        self.jobs_back = 0                 # jobs it answered None to (done here)
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])        # the folder holding the pestloc package
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env["PESTLOC_WORKERS"] = "1"                           # the child starts no helper of its own
-        self._proc = subprocess.Popen([sys.executable, "-P", "-m", "pestloc.segmentation.helper"], stdin=subprocess.PIPE,
+        self._proc = subprocess.Popen([sys.executable, "-P", "-m", "pestloc.helper"], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
         self.pid = os.getpid()             # a forked copy of this process has no threads for it (`_shared_helper`)
         threading.Thread(target=self._read, name="pestloc-helper-reader", daemon=True).start()
@@ -234,12 +217,12 @@ class _Helper:
             first = self.failed and not self._warned
             self._warned = self._warned or first
         if first:
-            warnings.warn(f"pestloc: the segmentation helper process {self.why}; refining in one process "
-                          "from now on", RuntimeWarning, stacklevel=3)
+            warnings.warn(f"pestloc: the helper process {self.why}; working in one process from now on",
+                          RuntimeWarning, stacklevel=3)
 
-    def run(self, segmenter, jobs, thr, floor, collect) -> list[list]:
-        key, blob = _segmenter_key(segmenter)
-        run = _Run(self, segmenter, jobs, thr, floor, collect, key, None if key in self._known else blob)
+    def run(self, kind, owner, jobs, costs, local, args) -> list:
+        key, blob = owner
+        run = _Run(self, kind, jobs, costs, local, args, key, None if key in self._known else blob)
         self._run = run
         try:
             out = run.go()
@@ -254,7 +237,7 @@ class _Helper:
         return out
 
     def send(self, msg) -> int:
-        """Queue a ``refine`` message for the child; returns its number (the child's answer carries it)."""
+        """Queue a message for the child; returns its number (the child's answer carries it)."""
         self._serial += 1
         self._outbox.put((self._serial, *msg))
         return self._serial
@@ -293,14 +276,15 @@ class _Run:
     failure the child's chunks go back into the queue.
     """
 
-    def __init__(self, helper, segmenter, jobs, thr, floor, collect, key, blob) -> None:
-        self.helper, self.segmenter, self.jobs = helper, segmenter, jobs
-        self.args = (thr, floor, collect)
+    def __init__(self, helper, kind, jobs, costs, local, args, key, blob) -> None:
+        self.helper, self.kind, self.jobs, self.local = helper, kind, jobs, local
+        self.args = tuple(args)
         self.key, self.blob = key, blob
-        self.cost = job_costs(jobs)
+        self.cost = list(costs)
         self.pending = deque(sorted(range(len(jobs)), key=lambda i: -self.cost[i]))
         self.out: list[Any] = [None] * len(jobs)
         self.sent: deque[tuple[int, list[int]]] = deque()       # (message number, chunk), in order
+        self.back: deque[int] = deque()                          # jobs the child handed back
         self.sent_any = False
         self.failure: str | None = None
         self.cond = threading.Condition()
@@ -309,7 +293,7 @@ class _Run:
         chunk = take_chunk(self.pending, self.cost, budget)
         if not chunk:
             return
-        n = self.helper.send(("refine", self.key, None if self.sent_any else self.blob,
+        n = self.helper.send((self.kind, self.key, None if self.sent_any else self.blob,
                               [self.jobs[i] for i in chunk], *self.args))
         self.sent_any = True
         self.sent.append((n, chunk))
@@ -325,8 +309,13 @@ class _Run:
             if status == "ok":
                 _, chunk = self.sent.popleft()
                 for i, found in zip(chunk, answer):
-                    self.out[i] = found
-                self.helper.jobs_done += len(chunk)
+                    if found is None:
+                        self.back.append(i)           # the child could not: done here
+                        self.helper.jobs_back += 1
+                    else:
+                        self.out[i] = found
+                        done = self.helper.jobs_done
+                        done[self.kind] = done.get(self.kind, 0) + 1
                 if not self.helper.failed:
                     while self.pending and len(self.sent) < DEPTH:
                         self._send_next(NEXT_CHUNK * sum(self.cost[j] for j in self.pending))
@@ -340,30 +329,29 @@ class _Run:
             self.pending.extend(chunk)
         self.sent.clear()
 
-    def go(self) -> list[list]:
-        seg, (thr, floor, collect) = self.segmenter, self.args
+    def go(self) -> list:
         with self.cond:
             total = sum(self.cost)
             for _ in range(DEPTH):
                 self._send_next(FIRST_CHUNK * total)
         while True:
             with self.cond:
-                if not self.pending:
+                if self.back:                                 # handed back by the child: here, never resent
+                    i = self.back.popleft()
+                elif self.pending:
+                    i = self.pending.popleft()
+                elif self.sent:                               # the child's last chunks
+                    if not self.cond.wait_for(lambda: not self.sent or self.back, timeout=TIMEOUT_S):
+                        self.failure = f"did not answer in {TIMEOUT_S:g} s"
+                        self._take_back()
+                    continue
+                else:
                     break
-                i = self.pending.popleft()
-            self.out[i] = seg._refine(self.jobs[i], thr, floor, collect)
-        with self.cond:
-            if self.sent and not self.cond.wait_for(lambda: not self.sent, timeout=TIMEOUT_S):
-                self.failure = f"did not answer in {TIMEOUT_S:g} s"
-                self._take_back()
-            left = list(self.pending)
-            self.pending.clear()
+            self.out[i] = self.local(i)
         if self.failure is not None:
             self.helper.fail(self.failure)
             self.helper.close(kill=True)
             self.helper.report()
-        for i in left:                                        # the child's share, back from a failure
-            self.out[i] = seg._refine(self.jobs[i], thr, floor, collect)
         return self.out
 
 
@@ -384,12 +372,14 @@ def _shared_helper() -> _Helper | _Failed:
 
 
 def status() -> dict[str, Any]:
-    """This process's helper: ``workers`` (the default), ``started``, ``ready``, ``failed`` and ``jobs``
-    (seeds the helper has refined)."""
+    """This process's helper: ``workers`` (the default), ``started``, ``ready``, ``failed``, and the jobs
+    the child has done (``jobs``, and per kind ``jobs_by_kind``) and handed back (``jobs_back``)."""
     h = _HELPER
-    return {"workers": default_workers(), "started": h is not None, "ready": bool(h is not None and not h.failed
-                                                                                  and h._ready.is_set()),
-            "failed": bool(h is not None and h.failed), "jobs": getattr(h, "jobs_done", 0)}
+    by_kind = dict(getattr(h, "jobs_done", {}))
+    return {"workers": default_workers(), "started": h is not None,
+            "ready": bool(h is not None and not h.failed and h._ready.is_set()),
+            "failed": bool(h is not None and h.failed), "jobs": sum(by_kind.values()), "jobs_by_kind": by_kind,
+            "jobs_back": getattr(h, "jobs_back", 0)}
 
 
 def shutdown() -> None:
@@ -423,30 +413,15 @@ class _Failed:
     report = _Helper.report
 
 
-def _segmenter_key(segmenter) -> tuple[str, bytes]:
-    """A digest of what the child needs to rebuild `segmenter` (config and ``keep_all``), and those bytes."""
-    cached = getattr(segmenter, "_helper_key", None)
-    if cached is not None and cached[0] is segmenter.config and cached[1] == segmenter.keep_all:
-        return cached[2], cached[3]
-    blob = pickle.dumps((segmenter.config, segmenter.keep_all), protocol=_PROTOCOL)
-    key = hashlib.sha1(blob).hexdigest()
-    segmenter._helper_key = (segmenter.config, segmenter.keep_all, key, blob)
-    return key, blob
-
-
 # ------------------------------------------------------------------ the child's side
 def _serve() -> None:
-    """The child's loop: rebuild segmenters from their configs, refine the jobs sent, answer in order."""
-    from dataclasses import replace
-
+    """The child's loop: run each chunk with its kind's handler, answer in order (with the chunk's number)."""
     import cv2
-
-    from .nir import NirSegmenter
     cv2.setNumThreads(1)                 # one core for this process; the parent keeps the other
     stdin = sys.stdin.buffer
     stdout = os.fdopen(os.dup(1), "wb")  # the answers; whatever else writes to fd 1 goes to stderr
     os.dup2(2, 1)
-    segmenters: dict[str, NirSegmenter] = {}
+    states: dict[str, dict] = {}         # per kind: what its handler keeps between chunks
     pickle.dump("ready", stdout, protocol=_PROTOCOL)
     stdout.flush()
     while True:
@@ -454,14 +429,11 @@ def _serve() -> None:
             msg = pickle.load(stdin)
         except EOFError:
             return                        # the parent has gone
-        number, _, key, blob, jobs, thr, floor, collect = msg
+        number, kind, key, blob, jobs, *args = msg
         try:
-            if blob is not None:
-                config, keep_all = pickle.loads(blob)
-                segmenters[key] = NirSegmenter(replace(config, edge_refiner=None), keep_all=keep_all, workers=1)
-            seg = segmenters[key]
-            reply = ("ok", [seg._refine(j, thr, floor, collect) for j in jobs])
-        except Exception as e:            # the parent redoes the share and reports it
+            mod, fn = HANDLERS[kind].split(":")
+            reply = ("ok", getattr(import_module(mod), fn)(states.setdefault(kind, {}), key, blob, jobs, *args))
+        except Exception as e:            # the parent redoes the chunk and reports it
             reply = ("error", f"{type(e).__name__}: {e}")
         pickle.dump((number, *reply), stdout, protocol=_PROTOCOL)
         stdout.flush()

@@ -1,0 +1,106 @@
+"""The `Locator`'s targets as jobs that the helper process can match and triangulate (`pestloc.helper`).
+
+Once a target's strike point and sample points are known and its rectified
+crops of both images are cut (`Locator._match_prepare`), its matching and
+triangulation (`Locator._match_finish`) read nothing else of the frame. A
+`MatchJob` carries the target and those crops; `match_targets` has part of
+a frame's jobs done by the helper process on the second core and returns
+every target in order, the same as one process gives (tests/test_helper.py).
+
+The child rebuilds the locator from its rig, configuration and robot
+transform (`serve`), so only a plain `Locator` is shared. A job the child
+cannot finish (its matches would need the images outside the crops, which
+the crops' margins are made to prevent) is done in this process.
+
+Timings: with the helper, the matching of the targets runs in both
+processes at once; the ``match`` and ``triangulate`` stages then report that
+section's wall time, split between them in proportion to the time each
+took in the jobs, so that the stages still add up to the frame's time.
+"""
+
+from __future__ import annotations
+
+import pickle
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from . import helper
+
+JOB_OVERHEAD = 60000.0   # px² of crop added to each target's crop area in its cost estimate
+STAGES = ("rectify", "match", "triangulate")
+
+
+class MatchJob(NamedTuple):
+    """One target prepared for matching: the target, `Locator._match_prepare`'s tuple (with the rectified
+    crops), its 2D strike point (full image, px) and its `StrikePoint`."""
+
+    tgt: Any
+    prep: tuple
+    p2d: np.ndarray
+    sp: Any
+
+
+def match_targets(locator, jobs: list[MatchJob], grey_l, grey_r, timings: dict) -> list[tuple[Any, list]]:
+    """``(target, row offsets)`` of each job, matched and triangulated; `timings` (ms) gets their stages."""
+    def finish(i, tm):
+        j = jobs[i]
+        offsets: list = []
+        locator._match_finish(j.tgt, j.prep, j.p2d, j.sp, grey_l, grey_r, tm, offsets)
+        return j.tgt, offsets
+
+    if not (_plain(locator) and locator.workers >= 2 and len(jobs) >= 2):
+        return [finish(i, timings) for i in range(len(jobs))]
+
+    def local(i):
+        tm = dict.fromkeys(STAGES, 0.0)
+        return (*finish(i, tm), tm)
+    t0 = time.perf_counter()
+    done = helper.run_shared("match", _owner(locator), jobs, [j.prep[-1].w * j.prep[-1].h + JOB_OVERHEAD
+                                                                 for j in jobs], local, workers=locator.workers)
+    wall = 1e3 * (time.perf_counter() - t0)
+    spent = {k: sum(d[2].get(k, 0.0) for d in done) for k in STAGES}
+    total = sum(spent.values())
+    for k in STAGES:                       # the section's wall time, shared out as the jobs spent theirs
+        timings[k] += wall * spent[k] / total if total > 0 else 0.0
+    return [(tgt, offsets) for tgt, offsets, _ in done]
+
+
+def _plain(locator) -> bool:
+    """Whether the child's rebuilt locator does what `locator` does (a `Locator` itself, no method replaced)."""
+    from .pipeline import Locator
+    own = vars(locator)
+    return type(locator) is Locator and not any(k in own for k, v in vars(Locator).items() if callable(v))
+
+
+def _owner(locator) -> tuple[str, bytes]:
+    """`helper.owner_key` of the locator's rig, configuration and robot transform, cached on it."""
+    parts = (locator.rig, locator.config, locator.robot_from_camera)
+    cached = getattr(locator, "_helper_key", None)
+    if cached is not None and all(a is b for a, b in zip(cached[0], parts)):
+        return cached[1]
+    key = helper.owner_key(parts)
+    locator._helper_key = (parts, key)
+    return key
+
+
+def serve(state: dict, key: str, blob: bytes | None, jobs: list[MatchJob]) -> list:
+    """The child's side (`helper.HANDLERS`): rebuild the locator of `key`, finish each job (None: it could not)."""
+    if blob is not None:
+        from .pipeline import Locator
+        rig, config, robot_from_camera = pickle.loads(blob)
+        state[key] = Locator(rig, segmenter="truth", config=config, robot_from_camera=robot_from_camera, workers=1)
+    loc = state[key]
+    out = []
+    for j in jobs:
+        j.prep[-1].matcher = loc.matcher
+        tm = dict.fromkeys(STAGES, 0.0)
+        offsets: list = []
+        try:
+            loc._match_finish(j.tgt, j.prep, j.p2d, j.sp, None, None, tm, offsets)
+        except Exception:                  # e.g. a match outside the crops, which needs the images: done there
+            out.append(None)
+            continue
+        out.append((j.tgt, offsets, tm))
+    return out
