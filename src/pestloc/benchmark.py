@@ -324,15 +324,48 @@ def run_segmenter(scenes: list[BenchScene], cfg: BenchConfig, segmenter: str = "
     return res
 
 
+def run_interleaved(scenes: list[BenchScene], cfg: BenchConfig, segmenters: tuple[str, ...], *,
+                    memo: dict | None = None, progress=_null_progress) -> dict[str, dict[str, Any]]:
+    """`run_segmenter` of several segmenters, taking turns run by run on each scene (fair on a machine whose
+    speed drifts); kept in `memo` as `run_segmenter` keeps them."""
+    if memo is not None and all((seg, False) in memo for seg in segmenters):
+        return {seg: memo[(seg, False)] for seg in segmenters}
+    from .helper import wait_until_ready
+    wait_until_ready()
+    runs: dict[str, list] = {seg: [] for seg in segmenters}
+    dets: dict[str, list] = {seg: [] for seg in segmenters}
+    with progress(f"locate: {', '.join(segmenters)}, taking turns", len(scenes)) as advance:
+        for s in scenes:
+            locs = {seg: _locator(s.calib, seg) for seg in segmenters}
+            for seg, loc in locs.items():                       # warm-up
+                time_locate(loc, s, repeats=0, warmup=cfg.warmup)
+            last = {}
+            for _ in range(cfg.repeats):
+                for seg, loc in locs.items():
+                    r, last[seg] = time_locate(loc, s, repeats=1, warmup=0)
+                    runs[seg] += r
+            for seg in segmenters:
+                dets[seg].append(last[seg])
+            advance()
+    out = {}
+    for seg in segmenters:
+        out[seg] = {"runs": len(runs[seg]), "timings_ms": stage_summary(runs[seg]),
+                    "accuracy": accuracy(scenes, dets[seg]), "dets": dets[seg]}
+        if memo is not None:
+            memo[(seg, False)] = out[seg]
+    return out
+
+
 def bench_stages(scenes: list[BenchScene], cfg: BenchConfig, *, memo: dict | None = None,
                  progress=_null_progress) -> dict[str, Any]:
     """Per-stage timings and accuracy of the NIR pipeline and of the pipeline on ground-truth masks."""
     out: dict[str, Any] = {"image_wh": list(scenes[0].calib.image_size_wh), "roi": centred_roi(cfg.roi_wh),
                            "n_scenes": len(scenes), "repeats": cfg.repeats, "warmup": cfg.warmup,
                            "runs": {}, "timings_ms": {}, "accuracy": {}}
+    both = run_interleaved(scenes, cfg, ("nir", ONE_PROCESS), memo=memo, progress=progress)
     for label, seg, gt in (("nir", "nir", False), ("nir_one_process", ONE_PROCESS, False),
                            ("gt_masks", "nir", True)):
-        r = run_segmenter(scenes, cfg, seg, gt_masks=gt, memo=memo, progress=progress)
+        r = both[seg] if not gt else run_segmenter(scenes, cfg, seg, gt_masks=gt, memo=memo, progress=progress)
         out["runs"][label] = r["runs"]
         out["timings_ms"][label] = r["timings_ms"]
         out["accuracy"][label] = _no_per_target(r["accuracy"])

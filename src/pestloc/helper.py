@@ -289,14 +289,22 @@ class _Run:
         self.failure: str | None = None
         self.cond = threading.Condition()
 
-    def _send_next(self, budget: float) -> None:            # with `cond` held
+    def _send_next(self, budget: float) -> bool:            # with `cond` held
+        """Send the child the next chunk, unless the child already holds more work than this process would
+        have left: the chunk would then end later there than here (two jobs: one each, not both to the
+        child while this process waits)."""
         chunk = take_chunk(self.pending, self.cost, budget)
         if not chunk:
-            return
+            return False
+        held = sum(self.cost[i] for _, ch in self.sent for i in ch)
+        if held > sum(self.cost[i] for i in self.pending):
+            self.pending.extendleft(reversed(chunk))
+            return False
         n = self.helper.send((self.kind, self.key, None if self.sent_any else self.blob,
                               [self.jobs[i] for i in chunk], *self.args))
         self.sent_any = True
         self.sent.append((n, chunk))
+        return True
 
     def answered(self, number: int | None, status: str, answer) -> None:
         """An answer of the child (reader thread), to message `number`: ``"ok"`` with the results, ``"error"``
@@ -318,7 +326,8 @@ class _Run:
                         done[self.kind] = done.get(self.kind, 0) + 1
                 if not self.helper.failed:
                     while self.pending and len(self.sent) < DEPTH:
-                        self._send_next(NEXT_CHUNK * sum(self.cost[j] for j in self.pending))
+                        if not self._send_next(NEXT_CHUNK * sum(self.cost[j] for j in self.pending)):
+                            break
             else:
                 self.failure = "stopped" if status == "dead" else f"failed ({answer})"
                 self._take_back()
@@ -333,7 +342,8 @@ class _Run:
         with self.cond:
             total = sum(self.cost)
             for _ in range(DEPTH):
-                self._send_next(FIRST_CHUNK * total)
+                if not self._send_next(FIRST_CHUNK * total):
+                    break
         while True:
             with self.cond:
                 if self.back:                                 # handed back by the child: here, never resent

@@ -91,7 +91,7 @@ def to_markdown(rep: dict) -> str:
               + (f"it did {hp['jobs']} jobs in this run, {_kinds(hp)}" if hp.get("jobs") else
                  "**not used in this run**")
               + "); `NIR, one process` is the NIR pipeline with `workers=1` (the same targets), and `ratio` the "
-              "NIR pipeline's median over it. With the helper, `match` and `triangulate` are the wall time of "
+              "NIR pipeline's median over it (the two take turns, run by run). With the helper, `match` and `triangulate` are the wall time of "
               "the matching, split between the two in proportion to their time in the jobs.", ""]
         L += ["### Accuracy (mm, matched targets; strike hit = 3D error within 1.4 mm)", ""]
         rows = []
