@@ -422,10 +422,11 @@ def test_local_angle_to_the_rows_follows_a_bent_body():
     assert 0.3 < loc._row_alignment(path)[1] < 0.7
 
 
-def test_centroid_pairs_narrow_the_search(scenes, locator):
+def test_centroid_pairs_narrow_the_search(scenes, locator, monkeypatch):
     """With the right view's instances, each target is paired by centroid: its disparity lies near the
     true one, the template search covers only the margin around it, and the located points stay put."""
     from pestloc.roi_matching import RoiMatcher
+    monkeypatch.setattr(locator, "workers", 1)     # the spy below sees this process's matches only
     s = scenes[0]
     left_inst = instances_from_labels(s.left_instances)
     right_inst = instances_from_labels(s.right_instances)
