@@ -216,3 +216,16 @@ def test_a_target_the_child_cannot_finish_is_finished_here(fresh_helper):
 
 def to_result_dict_target(tgt) -> dict:
     return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in vars(tgt).items() if k != "instance"}
+
+
+def test_a_job_that_cannot_be_pickled_is_done_here(fresh_helper):
+    assert helper.wait_until_ready()
+    jobs = [lambda: None for _ in range(6)]            # lambdas do not pickle
+    out = helper.run_shared("refine", ("k", b""), jobs, [1.0] * 6, lambda i: i * 10)
+    assert out == [0, 10, 20, 30, 40, 50]
+    assert not helper.status()["failed"]
+
+
+def test_the_child_runs_this_copy_of_pestloc(fresh_helper):
+    assert helper.wait_until_ready()
+    assert not helper.status()["failed"]             # its package folder is ours (checked when it starts)

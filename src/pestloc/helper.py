@@ -152,7 +152,7 @@ class _Helper:
         self.jobs_done: dict[str, int] = {}   # jobs done by the child, per kind
         self.jobs_back = 0                 # jobs it answered None to (done here)
         env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])        # the folder holding the pestloc package
+        root = str(Path(__file__).resolve().parents[1])        # the folder holding the pestloc package
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env["PESTLOC_WORKERS"] = "1"                           # the child starts no helper of its own
         self._proc = subprocess.Popen([sys.executable, "-P", "-m", "pestloc.helper"], stdin=subprocess.PIPE,
@@ -167,7 +167,10 @@ class _Helper:
         try:
             while True:
                 msg = pickle.load(self._proc.stdout)
-                if msg == "ready":
+                if isinstance(msg, tuple) and msg and msg[0] == "ready":
+                    if msg[1] != str(Path(__file__).resolve().parent):
+                        self.fail(f"runs another copy of pestloc ({msg[1]})")
+                        self.close(kill=True)
                     self._ready.set()
                     continue
                 run = self._run
@@ -190,9 +193,9 @@ class _Helper:
                     pass
                 return
             try:
-                pickle.dump(msg, self._proc.stdin, protocol=_PROTOCOL)
+                self._proc.stdin.write(msg)
                 self._proc.stdin.flush()
-            except (OSError, ValueError):
+            except Exception:
                 self.fail("could not be reached")
                 run = self._run
                 if run is not None:
@@ -226,7 +229,12 @@ class _Helper:
         self._run = run
         try:
             out = run.go()
-        except BaseException:              # an interrupted frame: its chunks' answers must not reach the next
+        except Exception:                  # a job's own error (one process would raise it too): the child's
+            if not run.drain():            # chunks are answered first, so that none reaches the next frame
+                self.fail("was interrupted")
+                self.close(kill=True)
+            raise
+        except BaseException:              # Ctrl-C: its chunks' answers must not reach the next frame
             self.fail("was interrupted")
             self.close(kill=True)
             raise
@@ -237,9 +245,11 @@ class _Helper:
         return out
 
     def send(self, msg) -> int:
-        """Queue a message for the child; returns its number (the child's answer carries it)."""
+        """Pickle a message for the child (here: a job that cannot be pickled raises here) and queue it;
+        returns its number (the child's answer carries it)."""
+        data = pickle.dumps((self._serial + 1, *msg), protocol=_PROTOCOL)
         self._serial += 1
-        self._outbox.put((self._serial, *msg))
+        self._outbox.put(data)
         return self._serial
 
     def close(self, kill: bool = False) -> None:
@@ -300,8 +310,12 @@ class _Run:
         if held > sum(self.cost[i] for i in self.pending):
             self.pending.extendleft(reversed(chunk))
             return False
-        n = self.helper.send((self.kind, self.key, None if self.sent_any else self.blob,
-                              [self.jobs[i] for i in chunk], *self.args))
+        try:
+            n = self.helper.send((self.kind, self.key, None if self.sent_any else self.blob,
+                                  [self.jobs[i] for i in chunk], *self.args))
+        except Exception:                  # a job that cannot be pickled: this chunk is done here
+            self.back.extend(chunk)
+            return False
         self.sent_any = True
         self.sent.append((n, chunk))
         return True
@@ -337,6 +351,11 @@ class _Run:
         for _, chunk in self.sent:
             self.pending.extend(chunk)
         self.sent.clear()
+
+    def drain(self) -> bool:
+        """Wait (at most `TIMEOUT_S`) until the child has answered every chunk it holds; whether it did."""
+        with self.cond:
+            return self.cond.wait_for(lambda: not self.sent, timeout=TIMEOUT_S)
 
     def go(self) -> list:
         with self.cond:
@@ -432,7 +451,7 @@ def _serve() -> None:
     stdout = os.fdopen(os.dup(1), "wb")  # the answers; whatever else writes to fd 1 goes to stderr
     os.dup2(2, 1)
     states: dict[str, dict] = {}         # per kind: what its handler keeps between chunks
-    pickle.dump("ready", stdout, protocol=_PROTOCOL)
+    pickle.dump(("ready", str(Path(__file__).resolve().parent)), stdout, protocol=_PROTOCOL)
     stdout.flush()
     while True:
         try:

@@ -74,9 +74,17 @@ def _plain(locator) -> bool:
     return type(locator) is Locator and not any(k in own for k, v in vars(Locator).items() if callable(v))
 
 
+def _parts(locator) -> tuple:
+    """What `_match_finish` reads of a locator: its rig, configuration, robot transform, workspace, disparity
+    range and its matcher's settings (attributes a caller may have set after construction included)."""
+    m = locator.matcher
+    return (locator.rig, locator.config, locator.robot_from_camera, locator.workspace_mm,
+            locator.disparity_range_px, m.disparity_range_px, m.match_config, m.mask_margin_px)
+
+
 def _owner(locator) -> tuple[str, bytes]:
-    """`helper.owner_key` of the locator's rig, configuration and robot transform, cached on it."""
-    parts = (locator.rig, locator.config, locator.robot_from_camera)
+    """`helper.owner_key` of `_parts` of the locator, cached on it while they stay the same objects."""
+    parts = _parts(locator)
     cached = getattr(locator, "_helper_key", None)
     if cached is not None and all(a is b for a, b in zip(cached[0], parts)):
         return cached[1]
@@ -89,8 +97,14 @@ def serve(state: dict, key: str, blob: bytes | None, jobs: list[MatchJob]) -> li
     """The child's side (`helper.HANDLERS`): rebuild the locator of `key`, finish each job (None: it could not)."""
     if blob is not None:
         from .pipeline import Locator
-        rig, config, robot_from_camera = pickle.loads(blob)
-        state[key] = Locator(rig, segmenter="truth", config=config, robot_from_camera=robot_from_camera, workers=1)
+        from .roi_matching import RoiMatcher
+        rig, config, robot_from_camera, workspace, d_range, m_range, m_config, m_margin = pickle.loads(blob)
+        loc = Locator(rig, segmenter="truth", config=config, robot_from_camera=robot_from_camera, workers=1)
+        loc.workspace_mm, loc.disparity_range_px = workspace, d_range
+        if (m_range, m_config, m_margin) != (loc.matcher.disparity_range_px, loc.matcher.match_config,
+                                            loc.matcher.mask_margin_px):
+            loc.matcher = RoiMatcher(rig, m_range, match_config=m_config, mask_margin_px=m_margin)
+        state[key] = loc
     loc = state[key]
     out = []
     for j in jobs:

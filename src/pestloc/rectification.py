@@ -85,6 +85,15 @@ class StereoRig:
     alpha: float = 0.0
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
 
+    def __getstate__(self) -> dict:
+        """Pickled without the cached full-image maps (`maps` makes them again)."""
+        state = dict(self.__dict__)
+        state["_cache"] = {}
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+
     # ------------------------------------------------------------------ build
     @staticmethod
     def from_calibration(calib: StereoCalibration, *, alpha: float = 0.0,
