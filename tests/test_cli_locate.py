@@ -297,3 +297,25 @@ def test_locate_edge_refiner_option(tmp_path, data, capsys):
     d_, e_ = (json.loads((tmp_path / n).read_text())["targets"] for n in ("d.json", "e.json"))
     assert len(d_) == len(e_) >= 1 and [t["score"] for t in d_] == [t["score"] for t in e_]
     assert [t["mask_rle"] for t in d_] != [t["mask_rle"] for t in e_]
+
+
+def test_batch_in_one_process_gives_the_same_results(tmp_path, data):
+    root, dirs = data
+    outs = {}
+    for w in ("1", "2"):
+        out = tmp_path / f"out{w}"
+        assert main(["locate", str(root / "scene_*" / "left.png"), str(root / "scene_*" / "right.png"),
+                     "--calib", str(dirs[0] / "calib.json"), "--out", str(out), "--workers", w]) == 0
+        outs[w] = [{k: v for k, v in json.loads(p.read_text()).items() if k != "timings_ms"}
+                   for p in sorted(out.glob("scene_*_left.json"))]
+    assert len(outs["1"]) == len(dirs) and outs["1"] == outs["2"]
+
+
+def test_set_workers_reaches_the_segmenter():
+    from pestloc.commands.locate import set_workers
+    from pestloc.pipeline import Locator
+    from pestloc.rectification import StereoRig
+    from pestloc.synthetic import default_calibration
+    loc = Locator(StereoRig.from_calibration(default_calibration(rng=0), warn=False))
+    set_workers(loc, 1)
+    assert loc.workers == 1 and loc.segmenter.workers == 1

@@ -21,6 +21,13 @@ def register(app: typer.Typer) -> None:
     app.command("locate")(locate)
 
 
+def set_workers(locator, workers: int) -> None:
+    """The processes `locator` and its segmenter use (`pestloc.helper`)."""
+    locator.workers = int(workers)
+    if hasattr(locator.segmenter, "workers"):
+        locator.segmenter.workers = int(workers)
+
+
 def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                   centroid_search: bool = False, continuation_check: bool = False, nir_acceptance: str | None = None,
                   edge_refiner: str | None = None, max_body_length_mm: float = 40.0,
@@ -132,6 +139,11 @@ def locate(
         help="Do not fire where the mask is narrower than 3/4 of the body along this many body widths of its "
              "path (flags narrow_section, occluded): a shadow band or vein joined to the body. Default: the "
              "pipeline's (docs/pipeline.md); 0: no test."),
+    workers: int = typer.Option(
+        None, "--workers", min=1,
+        help="Processes per pair: 2 shares the candidates and targets with a helper process on a second core "
+             "(the same result). Default: 1 for one pair (the helper would not be ready in time), else "
+             "PESTLOC_WORKERS or 2 with two or more CPUs."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
@@ -139,6 +151,8 @@ def locate(
                                    max_body_length_mm, max_narrow_section)
     lp, rp = Path(left), Path(right)
     many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
+    if workers is not None or not many:
+        set_workers(locator, workers or 1)
     if not many:
         result, det, imgs = locate_pair(locator, lp, rp, truth=truth)
         io.write_json(out, result)
