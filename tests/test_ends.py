@@ -123,7 +123,7 @@ def test_growth_settings_are_checked():
 
 def test_the_nir_segmenter_grows_its_masks_only_when_asked(monkeypatch):
     """`NirConfig.grow_ends` runs `grow_cut_ends` on every accepted mask, with the others as obstacles."""
-    from pestloc.segmentation import nir
+    from pestloc.segmentation import ends, nir
     from pestloc.segmentation.base import ScaleHint
     from pestloc.synthetic import PRESETS, default_calibration, make_scene
     cal = default_calibration(rng=0)
@@ -134,13 +134,13 @@ def test_the_nir_segmenter_grows_its_masks_only_when_asked(monkeypatch):
     def spy(grey, inst, **kw):
         calls.append((inst, kw))
         return inst
-    monkeypatch.setattr(nir, "grow_cut_ends", spy)
+    monkeypatch.setattr(ends, "grow_cut_ends", spy)
     hint = ScaleHint(cal.left.fx, (400.0, 600.0))
-    out = nir.NirSegmenter(scale=hint).segment(img)
+    out = nir.NirSegmenter(scale=hint, workers=1).segment(img)    # the spy sees this process's calls only
     assert len(out) >= 2 and len(calls) == len(out)
     assert all(len(kw["others"]) == len(out) - 1 and all(o is not inst for o in kw["others"])
                for inst, kw in calls)
     assert calls[0][1]["reach"] == 1.5 and calls[0][1]["trim"] is not None
     calls.clear()
-    nir.NirSegmenter(NirConfig(grow_ends=False), scale=hint).segment(img)
+    nir.NirSegmenter(NirConfig(grow_ends=False), scale=hint, workers=1).segment(img)
     assert not calls

@@ -14,7 +14,9 @@ from pestloc.rectification import StereoRig
 from pestloc.results import to_result_dict
 from pestloc.segmentation import seed_jobs
 from pestloc.segmentation.base import ScaleHint
-from pestloc.segmentation.nir import NirSegmenter
+from dataclasses import replace
+
+from pestloc.segmentation.nir import NirConfig, NirSegmenter
 from pestloc.synthetic import PRESETS, default_calibration, make_scene
 
 CAL = default_calibration(rng=0)
@@ -229,3 +231,33 @@ def test_a_job_that_cannot_be_pickled_is_done_here(fresh_helper):
 def test_the_child_runs_this_copy_of_pestloc(fresh_helper):
     assert helper.wait_until_ready()
     assert not helper.status()["failed"]             # its package folder is ours (checked when it starts)
+
+
+def test_growing_ends_in_a_window_is_growing_them_in_the_frame(frames):
+    """`seed_jobs.grow_window` holds every pixel `grow_cut_ends` reads: in-window results are the frame's."""
+    from pestloc.segmentation.ends import grow_cut_ends
+    seg = NirSegmenter(scale=SCALE, workers=1, config=replace(NirConfig(), grow_ends=False))
+    cfg = seg.config
+    params = dict(reach=cfg.grow_reach, fraction=cfg.grow_fraction, gate=cfg.grow_gate, trim=cfg.shadow_trim)
+    grown = 0
+    extra = [make_scene(PRESETS[p], calib=CAL, roi=ROI, rng=s, n_larvae=6, right=False).left
+             for p, s in (("default", 9), ("default", 14), ("hard", 3))]     # one end grows in each
+    for img in list(frames) + extra:
+        insts = seg.segment(img)
+        key, blob = helper.owner_key(params)
+        jobs = [seed_jobs._grow_job(img, insts, i, cfg.grow_reach) for i in range(len(insts))]
+        windowed = seed_jobs.serve_grow({}, key, blob, jobs)
+        for i, (inst, w) in enumerate(zip(insts, windowed)):
+            g = grow_cut_ends(img, inst, others=insts[:i] + insts[i + 1:], **params)
+            assert g.offset_xy == w.offset_xy and np.array_equal(g.mask, w.mask)
+            grown += g is not inst
+    assert grown >= 3                                   # the growth itself was compared
+
+
+def test_segment_with_the_helper_grows_the_same_ends(frames, fresh_helper):
+    one = NirSegmenter(scale=SCALE, workers=1)
+    two = NirSegmenter(scale=SCALE, workers=2)
+    assert helper.wait_until_ready()
+    for img in frames:
+        assert _result(two, img) == _result(one, img)
+    assert helper.status()["jobs_by_kind"].get("grow", 0) >= 2

@@ -76,6 +76,7 @@ def default_workers() -> int:
 
 # the job kinds: kind -> "module:function" that the child runs on a chunk (`_serve`)
 HANDLERS = {"refine": "pestloc.segmentation.seed_jobs:serve",
+            "grow": "pestloc.segmentation.seed_jobs:serve_grow",
             "match": "pestloc.match_jobs:serve"}
 
 

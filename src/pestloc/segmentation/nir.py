@@ -76,10 +76,9 @@ from ..types import Instance
 from .acceptance import AcceptanceModel
 from .bands import band_features
 from .base import ScaleHint, instances_from_labels, to_grey
-from .ends import grow_cut_ends
 from .crossing import CrossingConfig, split_crossing
 from ..helper import default_workers
-from .seed_jobs import SeedJob, refine_seeds
+from .seed_jobs import SeedJob, grow_ends, refine_seeds
 from .shadow import ShadowTrimConfig, trim_cast_shadow
 
 
@@ -286,9 +285,8 @@ class NirSegmenter:
         grey = check_image(image)           # once: `_segment` takes a grey frame as it is
         out = self._segment(grey)
         cfg = self.config
-        if cfg.grow_ends and not self.keep_all:   # ends cut short grown back (`config.grow_ends`)
-            out = [grow_cut_ends(grey, t, reach=cfg.grow_reach, fraction=cfg.grow_fraction, gate=cfg.grow_gate,
-                                 trim=cfg.shadow_trim, others=out[:i] + out[i + 1:]) for i, t in enumerate(out)]
+        if cfg.grow_ends and not self.keep_all:   # ends cut short grown back (`config.grow_ends`; on two
+            out = grow_ends(self, grey, out)        # processes where it pays, `seed_jobs`)
         if self._edge is not None:          # the rims re-decided (`config.edge_refiner`)
             out = self._edge(grey, out)
         return out

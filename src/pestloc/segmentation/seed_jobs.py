@@ -13,7 +13,7 @@ test's patch), runs in one process.
 from __future__ import annotations
 
 import pickle
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -99,3 +99,74 @@ def serve(state: dict, key: str, blob: bytes | None, jobs: list[SeedJob], thr: f
         state[key] = NirSegmenter(replace(config, edge_refiner=None), keep_all=keep_all, workers=1)
     seg = state[key]
     return [seg._refine(j, thr, floor, collect) for j in jobs]
+
+
+# ------------------------------------------------------------------ growing cut ends (`ends.grow_cut_ends`)
+class GrowJob(NamedTuple):
+    """One accepted instance whose cut ends may grow back, with the window of the frame that this reads.
+
+    ``inst`` and ``others`` (the frame's other instances that reach into the window) are in the window's
+    coordinates; ``xy`` is the window's offset in the frame.
+    """
+
+    grey: NDArray[np.uint8]
+    xy: tuple[int, int]
+    inst: Any
+    others: list
+
+
+def grow_window(shape_hw: tuple[int, int], inst, reach: float) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the frame window that `grow_cut_ends` of `inst` reads, clipped to the frame.
+
+    Its reads reach ``ceil(2 w) + 2`` px (`continuation_scores`) and ``ceil(reach w) + 8`` px
+    (`darkness_window`) beyond the mask's box, w the body width, which is below the box's longer side; the
+    window reaches ``ceil(max(2, reach) * side) + 10`` px. Where it is not clipped, both functions' own
+    windows lie inside it; where it is, its edge is the frame's, so they clip where they would.
+    """
+    h, w = inst.mask.shape
+    pad = int(np.ceil(max(2.0, float(reach)) * max(h, w))) + 10
+    x, y = inst.offset_xy
+    H, W = shape_hw
+    return max(x - pad, 0), max(y - pad, 0), min(x + w + pad, W), min(y + h + pad, H)
+
+
+def _grow_job(grey, insts: list, i: int, reach: float) -> GrowJob:
+    from ..types import Instance
+    x0, y0, x1, y1 = grow_window(grey.shape, insts[i], reach)
+
+    def shifted(t):
+        return Instance(t.mask, (t.offset_xy[0] - x0, t.offset_xy[1] - y0), t.score, t.label)
+    others = []
+    for k, t in enumerate(insts):
+        (tx, ty), (th, tw) = t.offset_xy, t.mask.shape
+        if k != i and tx < x1 and ty < y1 and tx + tw > x0 and ty + th > y0:
+            others.append(shifted(t))
+    return GrowJob(grey[y0:y1, x0:x1], (x0, y0), shifted(insts[i]), others)
+
+
+def grow_ends(segmenter, grey, insts: list) -> list:
+    """`grow_cut_ends` of each instance (the others as ``others``), on two processes where it pays."""
+    from .ends import grow_cut_ends
+    cfg = segmenter.config
+    params = dict(reach=cfg.grow_reach, fraction=cfg.grow_fraction, gate=cfg.grow_gate, trim=cfg.shadow_trim)
+
+    def local(i):
+        return grow_cut_ends(grey, insts[i], others=insts[:i] + insts[i + 1:], **params)
+    if not _plain(segmenter) or segmenter.workers < 2 or len(insts) < 2:
+        return [local(i) for i in range(len(insts))]
+    jobs = [_grow_job(grey, insts, i, cfg.grow_reach) for i in range(len(insts))]
+    return helper.run_shared("grow", helper.owner_key(params), jobs, [float(j.grey.size) for j in jobs], local,
+                             workers=segmenter.workers, min_jobs=2)
+
+
+def serve_grow(state: dict, key: str, blob: bytes | None, jobs: list[GrowJob]) -> list:
+    """The child's side of `grow_ends` (`helper.HANDLERS`): each job's grown instance, in frame coordinates."""
+    from ..types import Instance
+    from .ends import grow_cut_ends
+    if blob is not None:
+        state[key] = pickle.loads(blob)
+    out = []
+    for j in jobs:
+        r = grow_cut_ends(j.grey, j.inst, others=j.others, **state[key])
+        out.append(Instance(r.mask, (r.offset_xy[0] + j.xy[0], r.offset_xy[1] + j.xy[1]), r.score, r.label))
+    return out
