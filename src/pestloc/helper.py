@@ -1,9 +1,9 @@
 """A helper process on the second core: it takes part of a frame's per-candidate work.
 
 Two stages of a frame spend their time on many small, independent jobs:
-`nir` refines each low-res seed at full resolution
-(`pestloc.segmentation.seed_jobs`), and the `Locator` matches and
-triangulates each target (`pestloc.match_jobs`). Each job is small NumPy and
+`nir` refines each low-res seed at full resolution and grows the cut ends
+of each accepted instance (`pestloc.segmentation.seed_jobs`), and the
+`Locator` matches and triangulates each target (`pestloc.match_jobs`). Each job is small NumPy and
 OpenCV calls under Python's global lock, so threads do not run them in
 parallel (two threads gained about 10 % on `nir`); a second process does.
 `run_shared` sends part of a list of jobs to one child process and does the

@@ -1,4 +1,4 @@
-"""`nir`'s seeds as jobs that the helper process can refine (`pestloc.helper`).
+"""`nir`'s seeds, and its instances' cut ends, as jobs for the helper process (`pestloc.helper`).
 
 `NirSegmenter._refine` reads only a window of the frame around each low-res
 seed, so a seed and its windows make a self-contained `SeedJob`;
@@ -8,6 +8,10 @@ one process gives (tests/test_helper.py). The child rebuilds the segmenter
 from its configuration (`serve`), so only a plain `NirSegmenter` is shared:
 a subclass, or an instance with a method replaced (a timing wrapper, a
 test's patch), runs in one process.
+
+`grow_ends` does the same for the growth of cut ends
+(`ends.grow_cut_ends`) of each accepted instance: a `GrowJob` carries the
+window of the frame that it reads (`grow_window`).
 """
 
 from __future__ import annotations
