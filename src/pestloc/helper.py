@@ -61,7 +61,8 @@ _PROTOCOL = 5
 
 
 def default_workers() -> int:
-    """Processes a segmenter may use: ``PESTLOC_WORKERS`` if set, else 2 when the machine has 2 or more CPUs."""
+    """Processes a segmenter or locator may use: ``PESTLOC_WORKERS`` if set (at most 2 count), else 2 when the
+    machine has 2 or more CPUs."""
     env = os.environ.get("PESTLOC_WORKERS", "").strip()
     if env:
         try:
