@@ -3,7 +3,8 @@
 Two stages of a frame spend their time on many small, independent jobs:
 `nir` refines each low-res seed at full resolution and grows the cut ends
 of each accepted instance (`pestloc.segmentation.seed_jobs`), and the
-`Locator` matches and triangulates each target (`pestloc.match_jobs`). Each job is small NumPy and
+`Locator` finds each instance's strike point and matches and triangulates
+each target (`pestloc.match_jobs`). Each job is small NumPy and
 OpenCV calls under Python's global lock, so threads do not run them in
 parallel (two threads gained about 10 % on `nir`); a second process does.
 `run_shared` sends part of a list of jobs to one child process and does the
@@ -78,7 +79,8 @@ def default_workers() -> int:
 # the job kinds: kind -> "module:function" that the child runs on a chunk (`_serve`)
 HANDLERS = {"refine": "pestloc.segmentation.seed_jobs:serve",
             "grow": "pestloc.segmentation.seed_jobs:serve_grow",
-            "match": "pestloc.match_jobs:serve"}
+            "match": "pestloc.match_jobs:serve",
+            "strike": "pestloc.match_jobs:serve_strike"}
 
 
 def run_shared(kind: str, owner_key: tuple[str, bytes], jobs: list, costs: list[float],

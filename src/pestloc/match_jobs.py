@@ -1,5 +1,7 @@
 """The `Locator`'s targets as jobs that the helper process can match and triangulate (`pestloc.helper`).
 
+(`strike_points` does the same for each instance's strike point and cut-end test, which read only its mask.)
+
 Once a target's strike point and sample points are known and its rectified
 crops of both images are cut (`Locator._match_prepare`), its matching and
 triangulation (`Locator._match_finish`) read nothing else of the frame. A
@@ -93,9 +95,40 @@ def _owner(locator) -> tuple[str, bytes]:
     return key
 
 
-def serve(state: dict, key: str, blob: bytes | None, jobs: list[MatchJob]) -> list:
-    """The child's side (`helper.HANDLERS`): rebuild the locator of `key`, finish each job (None: it could not)."""
-    if blob is not None:
+def strike_points(locator, instances: list, H: int, W: int) -> list[tuple[Any, bool]]:
+    """``(strike_point, cut end)`` of each instance, as `Locator.locate` computes them, on two processes where
+    it pays: the `StrikePoint` of its mask (border-aware) and, unless the mask is ``fragmented``,
+    `Locator._has_cut_end`. Both read only the instance."""
+    from .pipeline import _touches_border
+    from .strike import strike_point
+
+    def local(i):
+        inst = instances[i]
+        sp = strike_point(inst.mask, config=locator.config.strike, touches_border=_touches_border(inst, H, W))
+        return sp, ("fragmented" not in sp.flags and locator._has_cut_end(inst, sp, H, W))
+    if not (_plain(locator) and locator.workers >= 2 and len(instances) >= 2):
+        return [local(i) for i in range(len(instances))]
+    return helper.run_shared("strike", _owner(locator), instances, [float(i.mask.size) for i in instances], local,
+                             (H, W), workers=locator.workers)
+
+
+def serve_strike(state: dict, key: str, blob: bytes | None, instances: list, H: int, W: int) -> list:
+    """The child's side of `strike_points` (`helper.HANDLERS`)."""
+    from .pipeline import _touches_border
+    from .strike import strike_point
+    loc = _child_locator(key, blob)
+    out = []
+    for inst in instances:
+        sp = strike_point(inst.mask, config=loc.config.strike, touches_border=_touches_border(inst, H, W))
+        out.append((sp, "fragmented" not in sp.flags and loc._has_cut_end(inst, sp, H, W)))
+    return out
+
+
+_LOCATORS: dict = {}                       # the child's locators, by key (one per rig and configuration)
+
+
+def _child_locator(key: str, blob: bytes | None):
+    if blob is not None and key not in _LOCATORS:
         from .pipeline import Locator
         from .roi_matching import RoiMatcher
         rig, config, robot_from_camera, workspace, d_range, m_range, m_config, m_margin = pickle.loads(blob)
@@ -104,8 +137,13 @@ def serve(state: dict, key: str, blob: bytes | None, jobs: list[MatchJob]) -> li
         if (m_range, m_config, m_margin) != (loc.matcher.disparity_range_px, loc.matcher.match_config,
                                             loc.matcher.mask_margin_px):
             loc.matcher = RoiMatcher(rig, m_range, match_config=m_config, mask_margin_px=m_margin)
-        state[key] = loc
-    loc = state[key]
+        _LOCATORS[key] = loc
+    return _LOCATORS[key]
+
+
+def serve(state: dict, key: str, blob: bytes | None, jobs: list[MatchJob]) -> list:
+    """The child's side (`helper.HANDLERS`): rebuild the locator of `key`, finish each job (None: it could not)."""
+    loc = _child_locator(key, blob)
     out = []
     for j in jobs:
         j.prep[-1].matcher = loc.matcher

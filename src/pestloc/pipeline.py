@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from .end_checks import body_goes_on
 from .errors import InputError
 from .helper import default_workers
-from .match_jobs import MatchJob, match_targets
+from .match_jobs import MatchJob, match_targets, strike_points
 from .matching import MatchConfig, match_centroids
 from .rectification import StereoRig
 from .roi_matching import RoiMatcher
@@ -278,21 +278,21 @@ class Locator:
         rejected: list[Instance] = []
         row_offsets = []
         shared = _shared_pixels(instances)
-        for inst, d_c, sh in zip(instances, d_centroid, shared):
+        t = time.perf_counter()            # strike points and cut ends, on two processes where it pays
+        strikes = strike_points(self, instances, H, W)
+        timings["strike"] += _ms(t)
+        for inst, d_c, sh, (sp, cut_end) in zip(instances, d_centroid, shared, strikes):
             tgt = Target(id=len(targets) + 1, instance=inst, score=float(inst.score))
             if np.isfinite(d_c):
                 tgt.centroid_disparity_px = float(d_c)
-            t = time.perf_counter()
             x0, y0 = inst.offset_xy
-            sp = strike_point(inst.mask, config=cfg.strike, touches_border=_touches_border(inst, H, W))
-            timings["strike"] += _ms(t)
             tgt.flags.extend(sp.flags)
             if sh is not None:             # the mask shares pixels with another target's (crossing larvae
                 tgt.flags.append("overlapping")  # split by `nir`, or overlapping masks of any segmenter)
             t = time.perf_counter()
             if "fragmented" in sp.flags:  # the mask is cut: the visible piece's middle is not the larva's
                 tgt.flags.append("occluded")
-            elif self._has_cut_end(inst, sp, H, W):
+            elif cut_end:
                 tgt.flags.append("occluded")
             elif cfg.continuation_check and self._goes_on(grey_l, inst, sp):
                 tgt.flags.append("occluded")       # the mask stops in the middle of the body
