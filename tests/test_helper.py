@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import json
+import time
 
 from pestloc import helper, match_jobs
 from pestloc.pipeline import Locator
@@ -31,11 +32,22 @@ def frames():
             for s in (0, 1)]
 
 
+STEAL_AFTER = helper.STEAL_AFTER
+
+
 @pytest.fixture
-def fresh_helper():
+def fresh_helper(monkeypatch):
+    """A new helper that always waits for its child (the child's share then does not depend on the timing);
+    `stealing` lets this process do a late child's chunks."""
     helper.shutdown()
+    monkeypatch.setattr(helper, "STEAL_AFTER", float("inf"))
     yield
     helper.shutdown()
+
+
+@pytest.fixture
+def stealing(fresh_helper, monkeypatch):
+    monkeypatch.setattr(helper, "STEAL_AFTER", STEAL_AFTER)
 
 
 def _result(seg, img):
@@ -172,6 +184,7 @@ def test_targets_matched_in_two_processes_are_those_of_one(vertical, fresh_helpe
     for sc in scenes:
         assert _located(two, sc) == _located(one, sc)
     assert helper.status()["jobs_by_kind"].get("match", 0) >= 2
+    assert helper.status()["jobs_by_kind"].get("strike", 0) >= 1
     det = two.locate(scenes[0].left, scenes[0].right)
     t = det.timings_ms                                   # the shared stages are wall time: they fit in the total
     assert sum(t[k] for k in ("rectify", "segment", "strike", "match", "triangulate")) <= t["total"] * 1.001
@@ -261,3 +274,108 @@ def test_segment_with_the_helper_grows_the_same_ends(frames, fresh_helper):
     for img in frames:
         assert _result(two, img) == _result(one, img)
     assert helper.status()["jobs_by_kind"].get("grow", 0) >= 2
+
+
+# ------------------------------------------------------------------ a late child, warnings in the child
+def _slow_local(i):
+    time.sleep(0.01)
+    return i
+
+
+def _warm() -> dict:
+    """The helper started, its echo handler imported and every chunk answered; the status then."""
+    assert helper.wait_until_ready()
+    helper.run_shared("echo", ("k", b""), list(range(4)), [1.0] * 4, _slow_local)
+    deadline = time.perf_counter() + 60.0
+    while helper._HELPER.unanswered and time.perf_counter() < deadline:
+        time.sleep(0.01)
+    assert not helper._HELPER.unanswered
+    return helper.status()
+
+
+def test_a_late_child_is_not_waited_for(stealing):
+    assert helper.wait_until_ready()
+    t = time.perf_counter()
+    out = helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local, (5.0,))
+    took = time.perf_counter() - t
+    assert out == list(range(8))
+    assert took < 2.0                      # the child sleeps 5 s on each chunk: its chunks were done here
+    st = helper.status()
+    assert st["jobs_stolen"] >= 1 and not st["failed"]
+    # the next frame: the child is still asleep on them; its late answers land nowhere
+    assert helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local, (0.0,)) == list(range(8))
+
+
+def test_a_child_that_answers_in_time_keeps_its_share(stealing):
+    before = _warm()
+
+    def local(i):
+        time.sleep(0.05)
+        return i
+    out = helper.run_shared("echo", ("k", b""), list(range(12)), [1.0] * 12, local)
+    assert out == list(range(12))
+    st = helper.status()
+    assert st["jobs_by_kind"].get("echo", 0) - before["jobs_by_kind"].get("echo", 0) >= 2
+    assert st["jobs_stolen"] == before["jobs_stolen"]
+
+
+def test_a_child_stuck_past_the_timeout_is_given_up(stealing, monkeypatch):
+    assert helper.wait_until_ready()
+    monkeypatch.setattr(helper, "TIMEOUT_S", 0.3)
+    assert helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local, (30.0,)) == list(range(8))
+    assert not helper.status()["failed"]
+    time.sleep(0.4)
+    with pytest.warns(RuntimeWarning, match="did not answer"):
+        assert helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local) == list(range(8))
+    assert helper.status()["failed"]
+
+
+def test_a_warning_in_the_child_is_given_here(fresh_helper):
+    import warnings
+
+    def local(i):
+        warnings.warn("echo", UserWarning)
+        time.sleep(0.05)                   # slower than the child: its chunks are not done here for lateness
+        return i
+    before = _warm()
+    with pytest.warns(UserWarning, match="echo"):
+        out = helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, local, (0.0, True))
+    assert out == list(range(8))
+    st = helper.status()
+    assert st["jobs_back"] > before["jobs_back"]                  # the child's answers: None, done here
+    assert st["jobs_by_kind"] == before["jobs_by_kind"]
+
+
+def test_strike_points_in_the_child_are_those_of_this_process(fresh_helper):
+    """Unrefined (cut) masks, a mask at the frame's border and a fragmented one, under each cut-end setting."""
+    import pickle
+    from pestloc.pipeline import LocatorConfig
+    from pestloc.types import Instance
+    sc = make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=3, n_larvae=6)
+    rig = StereoRig.from_calibration(sc.calib, warn=False)
+    H, W = sc.left.shape[:2]
+    insts = [Instance.from_full_mask(sc.left_instances == i) for i in np.unique(sc.left_instances) if i]
+    extra = []
+    for inst in insts[:3]:
+        m = inst.mask.copy()
+        m[:, : m.shape[1] // 3] = False
+        extra.append(Instance(inst.mask, inst.offset_xy, unrefined=Instance(m, inst.offset_xy)))
+    extra.append(Instance(insts[0].mask, (0, 5)))
+    f = np.zeros((30, 60), bool)
+    f[5:15, 2:25] = True
+    f[5:15, 35:58] = True
+    extra.append(Instance(f, (400, 400)))
+    every = insts + extra
+
+    def fields(res):
+        return [pickle.dumps((s.point_xy, s.flags, s.body_width_px, s.path_xy, cut)) for s, cut in res]
+    cuts = set()
+    for cfg in (LocatorConfig(), LocatorConfig(cut_end_on="refined"), LocatorConfig(cut_end_on="unrefined")):
+        loc = Locator(rig, segmenter="truth", config=cfg, workers=1)
+        key, blob = match_jobs._owner(loc)
+        here = match_jobs.strike_points(loc, every, H, W)
+        child = match_jobs.serve_strike({}, key, blob, pickle.loads(pickle.dumps(every)), H, W)
+        assert fields(child) == fields(here)
+        cuts |= {cut for _, cut in here}
+        assert any("fragmented" in s.flags for s, _ in here)
+    assert cuts == {True, False}               # both answers of the cut-end test occur

@@ -16,16 +16,23 @@ the same as one process makes (tested).
   enough jobs. It takes work once it has started (about a second); frames
   before that run in one process.
 - A job travels pickled over the child's stdin with what it reads (a seed
-  and its windows of the frame, a target and its rectified crops); the
-  answers come back over its stdout. The objects that do the work (a
-  segmenter, a locator) are rebuilt in the child from their configuration,
-  sent once (`owner_key`).
+  and its windows of the frame, an accepted instance and the window its
+  ends grow in, an instance whose strike point is wanted, a target and its
+  rectified crops); the answers come back over its stdout. The objects
+  that do the work (a segmenter, a locator) are rebuilt in the child from
+  their configuration, sent once (`owner_key`). A chunk during which the
+  child would warn is answered None (done here, where the warning shows).
 - The work is shared out as it goes: the jobs wait costliest first (each
   kind estimates its jobs' cost); the child holds two chunks of them at a
   time and is sent the next as soon as it answers one (by the thread that
   reads its answers), while this process takes one job after another from
   the same queue. A job the child cannot do (an answer of None) is done
-  here.
+  here. When this process has nothing left to do while the child still
+  holds chunks (a child still starting its work on the first frame, or one
+  slowed by other load), it waits no longer than the child's last chunk
+  would take it (its own time per unit of cost in this frame), then does
+  that chunk itself; the child's late answer is ignored. A frame thus takes
+  at most about as long as in one process.
 - ``PESTLOC_WORKERS=1`` in the environment (or ``workers=1`` for one
   segmenter or locator) runs everything in one process. If the helper fails
   (it cannot start, it dies, it answers with an error or not within
@@ -48,6 +55,7 @@ import queue
 import subprocess
 import sys
 import threading
+import time
 import warnings
 from collections import deque
 from pathlib import Path
@@ -58,6 +66,8 @@ TIMEOUT_S = 30.0        # an answer later than this: the helper is given up
 DEPTH = 2               # chunks the child holds at a time
 FIRST_CHUNK = 0.2       # the child's first chunks: this share of the frame's estimated cost each
 NEXT_CHUNK = 0.2        # each later one: this share of the cost still waiting
+STEAL_AFTER = 2.0       # wait for the child's last chunk this many times its time here (at least
+STEAL_MIN_S = 0.02      # this long) before doing it here; inf: never (wait up to TIMEOUT_S)
 _PROTOCOL = 5
 
 
@@ -80,7 +90,8 @@ def default_workers() -> int:
 HANDLERS = {"refine": "pestloc.segmentation.seed_jobs:serve",
             "grow": "pestloc.segmentation.seed_jobs:serve_grow",
             "match": "pestloc.match_jobs:serve",
-            "strike": "pestloc.match_jobs:serve_strike"}
+            "strike": "pestloc.match_jobs:serve_strike",
+            "echo": "pestloc.helper:serve_echo"}
 
 
 def run_shared(kind: str, owner_key: tuple[str, bytes], jobs: list, costs: list[float],
@@ -103,6 +114,8 @@ def run_shared(kind: str, owner_key: tuple[str, bytes], jobs: list, costs: list[
         One worker, or fewer jobs than `min_jobs`: everything here.
     """
     helper = _shared_helper() if workers >= 2 and len(jobs) >= max(min_jobs, 1) else None
+    if helper is not None and not helper.failed and helper.stale():
+        helper.fail(f"did not answer in {TIMEOUT_S:g} s")
     if helper is not None and helper.failed:
         helper.report()                    # once, from this thread
         helper.close(kill=True)
@@ -151,10 +164,12 @@ class _Helper:
         self._run: _Run | None = None      # the frame being shared (answers go to it)
         self._serial = 0                   # numbers the chunks sent; the child answers with the number
         self._known: set[str] = set()      # owner keys the child holds
+        self.unanswered: dict[int, float] = {}   # message number -> when it was sent (`stale`)
         self._warned = False
         self.why = ""
         self.jobs_done: dict[str, int] = {}   # jobs done by the child, per kind
         self.jobs_back = 0                 # jobs it answered None to (done here)
+        self.jobs_stolen = 0               # jobs of its chunks done here because it was late
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])        # the folder holding the pestloc package
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -177,6 +192,7 @@ class _Helper:
                         self.close(kill=True)
                     self._ready.set()
                     continue
+                self.unanswered.pop(msg[0], None)
                 run = self._run
                 if run is not None:
                     run.answered(*msg)
@@ -212,6 +228,12 @@ class _Helper:
 
     def ready(self) -> bool:
         return self._ready.is_set() and not self.failed
+
+    def stale(self) -> bool:
+        """Whether a chunk sent more than `TIMEOUT_S` ago is still unanswered (one that a frame did itself
+        and left behind, see `_Run.go`): the child is stuck."""
+        oldest = min(list(self.unanswered.values()), default=None)
+        return oldest is not None and time.perf_counter() - oldest > TIMEOUT_S
 
     def fail(self, why: str) -> None:
         """Stop using the child; `report` warns about it."""
@@ -253,6 +275,7 @@ class _Helper:
         returns its number (the child's answer carries it)."""
         data = pickle.dumps((self._serial + 1, *msg), protocol=_PROTOCOL)
         self._serial += 1
+        self.unanswered[self._serial] = time.perf_counter()
         self._outbox.put(data)
         return self._serial
 
@@ -286,8 +309,11 @@ class _Run:
     `DEPTH` chunks; each answer (on the reader thread) stores its results
     and sends the next chunk of the jobs still waiting, so the child does
     not wait on this process. This process takes one job after another from
-    the same queue; at the end it waits for the child's chunks. On a
-    failure the child's chunks go back into the queue.
+    the same queue; at the end it waits for the child's chunks, each at most
+    `STEAL_AFTER` times as long as it would take here (at least
+    `STEAL_MIN_S`), and then does it itself (*steals* it;
+    a chunk the child answers meanwhile counts for the jobs not yet begun
+    here). On a failure the child's chunks go back into the queue.
     """
 
     def __init__(self, helper, kind, jobs, costs, local, args, key, blob) -> None:
@@ -298,7 +324,10 @@ class _Run:
         self.pending = deque(sorted(range(len(jobs)), key=lambda i: -self.cost[i]))
         self.out: list[Any] = [None] * len(jobs)
         self.sent: deque[tuple[int, list[int]]] = deque()       # (message number, chunk), in order
-        self.back: deque[int] = deque()                          # jobs the child handed back
+        self.back: deque[int] = deque()                          # jobs the child handed back (or late)
+        self.stolen: set[int] = set()                            # message numbers of chunks done here
+        self.local_s = 0.0                                       # this process's time on its jobs,
+        self.local_cost = 0.0                                    # and their cost
         self.sent_any = False
         self.failure: str | None = None
         self.cond = threading.Condition()
@@ -333,8 +362,16 @@ class _Run:
             if status == "ok" and len(answer) != len(self.sent[0][1]):
                 status, answer = "error", f"{len(answer)} answers to {len(self.sent[0][1])} jobs"
             if status == "ok":
-                _, chunk = self.sent.popleft()
+                n, chunk = self.sent.popleft()
                 for i, found in zip(chunk, answer):
+                    if n in self.stolen:              # done here: its jobs not yet begun are taken from the child
+                        if found is not None and i in self.back:
+                            self.back.remove(i)
+                            self.out[i] = found
+                            self.helper.jobs_stolen -= 1
+                            done = self.helper.jobs_done
+                            done[self.kind] = done.get(self.kind, 0) + 1
+                        continue
                     if found is None:
                         self.back.append(i)           # the child could not: done here
                         self.helper.jobs_back += 1
@@ -346,20 +383,46 @@ class _Run:
                     while self.pending and len(self.sent) < DEPTH:
                         if not self._send_next(NEXT_CHUNK * sum(self.cost[j] for j in self.pending)):
                             break
+            elif status == "error" and self.sent[0][0] in self.stolen:
+                self.sent.popleft()                   # done here anyway (its error, if any, is raised here)
             else:
                 self.failure = "stopped" if status == "dead" else f"failed ({answer})"
                 self._take_back()
             self.cond.notify_all()
 
     def _take_back(self) -> None:                             # with `cond` held
-        for _, chunk in self.sent:
-            self.pending.extend(chunk)
+        for n, chunk in self.sent:
+            if n not in self.stolen:
+                self.pending.extend(chunk)
         self.sent.clear()
+
+    def _live(self) -> list[tuple[int, list[int]]]:          # with `cond` held: the chunks not stolen
+        return [(n, ch) for n, ch in self.sent if n not in self.stolen]
+
+    def _steal(self, chunk_number: int, chunk: list[int]) -> None:   # with `cond` held
+        self.stolen.add(chunk_number)
+        self.back.extend(chunk)
+        self.helper.jobs_stolen += len(chunk)
 
     def drain(self) -> bool:
         """Wait (at most `TIMEOUT_S`) until the child has answered every chunk it holds; whether it did."""
         with self.cond:
             return self.cond.wait_for(lambda: not self.sent, timeout=TIMEOUT_S)
+
+    def _wait_for_child(self) -> None:                       # with `cond` held, nothing else to do here
+        """Wait for the child's last live chunk as long as it would take here, then steal it; with no
+        measure of this process's speed yet, wait up to `TIMEOUT_S` (then the helper is given up)."""
+        n, chunk = self._live()[-1]
+        wait = float("inf")
+        if self.local_cost > 0:
+            here = self.local_s / self.local_cost * sum(self.cost[i] for i in chunk)
+            wait = max(STEAL_AFTER * here, STEAL_MIN_S)
+        if wait < TIMEOUT_S:
+            if not self.cond.wait_for(lambda: self.back or all(m != n for m, _ in self.sent), timeout=wait):
+                self._steal(n, chunk)
+        elif not self.cond.wait_for(lambda: not self._live() or self.back, timeout=TIMEOUT_S):
+            self.failure = f"did not answer in {TIMEOUT_S:g} s"
+            self._take_back()
 
     def go(self) -> list:
         with self.cond:
@@ -373,14 +436,16 @@ class _Run:
                     i = self.back.popleft()
                 elif self.pending:
                     i = self.pending.popleft()
-                elif self.sent:                               # the child's last chunks
-                    if not self.cond.wait_for(lambda: not self.sent or self.back, timeout=TIMEOUT_S):
-                        self.failure = f"did not answer in {TIMEOUT_S:g} s"
-                        self._take_back()
+                elif self._live():                            # the child's last chunks
+                    self._wait_for_child()
                     continue
                 else:
                     break
+            t = time.perf_counter()
             self.out[i] = self.local(i)
+            with self.cond:
+                self.local_s += time.perf_counter() - t
+                self.local_cost += self.cost[i]
         if self.failure is not None:
             self.helper.fail(self.failure)
             self.helper.close(kill=True)
@@ -406,13 +471,14 @@ def _shared_helper() -> _Helper | _Failed:
 
 def status() -> dict[str, Any]:
     """This process's helper: ``workers`` (the default), ``started``, ``ready``, ``failed``, and the jobs
-    the child has done (``jobs``, and per kind ``jobs_by_kind``) and handed back (``jobs_back``)."""
+    the child has done (``jobs``, and per kind ``jobs_by_kind``), handed back (``jobs_back``) and was too late
+    for (``jobs_stolen``: done here)."""
     h = _HELPER
     by_kind = dict(getattr(h, "jobs_done", {}))
     return {"workers": default_workers(), "started": h is not None,
             "ready": bool(h is not None and not h.failed and h._ready.is_set()),
             "failed": bool(h is not None and h.failed), "jobs": sum(by_kind.values()), "jobs_by_kind": by_kind,
-            "jobs_back": getattr(h, "jobs_back", 0)}
+            "jobs_back": getattr(h, "jobs_back", 0), "jobs_stolen": getattr(h, "jobs_stolen", 0)}
 
 
 def shutdown() -> None:
@@ -455,6 +521,7 @@ def _serve() -> None:
     stdout = os.fdopen(os.dup(1), "wb")  # the answers; whatever else writes to fd 1 goes to stderr
     os.dup2(2, 1)
     states: dict[str, dict] = {}         # per kind: what its handler keeps between chunks
+    _warm_up()
     pickle.dump(("ready", str(Path(__file__).resolve().parent)), stdout, protocol=_PROTOCOL)
     stdout.flush()
     while True:
@@ -465,11 +532,52 @@ def _serve() -> None:
         number, kind, key, blob, jobs, *args = msg
         try:
             mod, fn = HANDLERS[kind].split(":")
-            reply = ("ok", getattr(import_module(mod), fn)(states.setdefault(kind, {}), key, blob, jobs, *args))
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                reply = ("ok", getattr(import_module(mod), fn)(states.setdefault(kind, {}), key, blob, jobs, *args))
+            if caught:                    # a warning would be lost here: the parent redoes the chunk and warns
+                reply = ("ok", [None] * len(jobs))
         except Exception as e:            # the parent redoes the chunk and reports it
             reply = ("error", f"{type(e).__name__}: {e}")
         pickle.dump((number, *reply), stdout, protocol=_PROTOCOL)
         stdout.flush()
+
+
+def _warm_up() -> None:
+    """Before the child says it is ready: import the handlers and run one small frame through `nir` and
+    the locator, so that the first chunks do not wait on imports and on loading compiled kernels (the
+    parent works alone until then)."""
+    try:
+        import numpy as np
+        from .pipeline import Locator
+        from .rectification import StereoRig
+        from .strike import strike_point
+        from .synthetic import default_calibration
+        for spec in HANDLERS.values():
+            import_module(spec.split(":")[0])
+        cal = default_calibration(rng=0)
+        w, h = cal.image_size_wh
+        left = np.full((h, w), 170, np.uint8)
+        right = left.copy()
+        for k in range(12):                          # a banded body, 250 px of disparity apart
+            left[1000:1012, 1400 + 10 * k:1406 + 10 * k] = 60
+            right[1000:1012, 1150 + 10 * k:1156 + 10 * k] = 60
+        Locator(StereoRig.from_calibration(cal, warn=False), workers=1).locate(left, right)
+        bar = np.zeros((20, 80), bool)
+        bar[7:13, 5:75] = True
+        strike_point(bar)
+    except Exception:                                # a warm-up only: the chunks work without it
+        pass
+
+
+def serve_echo(state: dict, key: str, blob: bytes | None, jobs: list, delay_s: float = 0.0,
+               warn: bool = False) -> list:
+    """The ``"echo"`` kind (a check of the helper itself): each job back unchanged, after `delay_s`
+    seconds; with `warn`, a warning too."""
+    time.sleep(delay_s)
+    if warn:
+        warnings.warn("echo", UserWarning)
+    return list(jobs)
 
 
 if __name__ == "__main__":

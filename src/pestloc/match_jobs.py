@@ -98,7 +98,7 @@ def _owner(locator) -> tuple[str, bytes]:
 def strike_points(locator, instances: list, H: int, W: int) -> list[tuple[Any, bool]]:
     """``(strike_point, cut end)`` of each instance, as `Locator.locate` computes them, on two processes where
     it pays: the `StrikePoint` of its mask (border-aware) and, unless the mask is ``fragmented``,
-    `Locator._has_cut_end`. Both read only the instance."""
+    `Locator._has_cut_end`. Both read only the instance (its mask, and its unrefined mask if it has one)."""
     from .pipeline import _touches_border
     from .strike import strike_point
 
@@ -108,8 +108,13 @@ def strike_points(locator, instances: list, H: int, W: int) -> list[tuple[Any, b
         return sp, ("fragmented" not in sp.flags and locator._has_cut_end(inst, sp, H, W))
     if not (_plain(locator) and locator.workers >= 2 and len(instances) >= 2):
         return [local(i) for i in range(len(instances))]
-    return helper.run_shared("strike", _owner(locator), instances, [float(i.mask.size) for i in instances], local,
+    return helper.run_shared("strike", _owner(locator), instances, [_strike_cost(i) for i in instances], local,
                              (H, W), workers=locator.workers)
+
+
+def _strike_cost(inst) -> float:
+    """A strike job's cost estimate: the pixels it thins (the unrefined mask is thinned again for its cut ends)."""
+    return float(inst.mask.size + (inst.unrefined.mask.size if inst.unrefined is not None else 0))
 
 
 def serve_strike(state: dict, key: str, blob: bytes | None, instances: list, H: int, W: int) -> list:

@@ -190,9 +190,10 @@ class Locator:
     robot_from_camera : (4, 4) ndarray, optional
         Rigid transform (mm) from the left camera frame to the robot's.
     workers : int, optional
-        Processes that match and triangulate a frame's targets: 2 shares
-        them with the helper process on a second core (`pestloc.helper`,
-        `pestloc.match_jobs`; the same result), 1 keeps them in this one.
+        Processes that find a frame's strike points (and cut-end tests) and
+        match and triangulate its targets: 2 shares them with the helper
+        process on a second core (`pestloc.helper`, `pestloc.match_jobs`;
+        the same result), 1 keeps them in this one.
         Default: ``PESTLOC_WORKERS``, else 2 on a machine with two or more
         CPUs. (A `nir` segmenter has its own ``workers``.)
     """
