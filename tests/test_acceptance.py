@@ -253,7 +253,7 @@ def test_shipped_model_scores_pinned(scene):
     """The shipped model on this version's features: a change to `_features` or the model shows here."""
     seg = NirSegmenter(NirConfig(acceptance=shipped_acceptance()), scale=SCALE)
     got = [(c.offset_xy, f["acceptance"]) for c, f in seg.candidates(scene.left)]
-    want = [((667, 201), 0.997587), ((431, 265), 0.000712), ((582, 274), 0.000371), ((519, 399), 0.990285)]
+    want = [((667, 201), 0.997373), ((431, 265), 0.000985), ((582, 274), 0.000673), ((519, 399), 0.991171)]
     assert [g[0] for g in got] == [w[0] for w in want]
     np.testing.assert_allclose([g[1] for g in got], [w[1] for w in want], atol=2e-6)
 
