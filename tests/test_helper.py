@@ -293,20 +293,37 @@ def _warm() -> dict:
     return helper.status()
 
 
-def test_a_late_child_is_not_waited_for(stealing):
-    assert helper.wait_until_ready()
+def _frame(f: int, delay_s: float = 0.0, n: int = 8) -> tuple[list, float]:
+    """One frame of echo jobs ``100 * f + i`` (its own values: an answer of another frame would show)."""
+    jobs = [100 * f + i for i in range(n)]
+
+    def local(i):
+        time.sleep(0.01)
+        return jobs[i]
     t = time.perf_counter()
-    out = helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local, (5.0,))
-    took = time.perf_counter() - t
-    assert out == list(range(8))
-    assert took < 2.0                      # the child sleeps 5 s on each chunk: its chunks were done here
+    out = helper.run_shared("echo", ("k", b""), jobs, [1.0] * n, local, (delay_s,))
+    assert out == jobs
+    return out, time.perf_counter() - t
+
+
+def test_a_late_child_is_not_waited_for(stealing):
+    before = _warm()
+    _, took = _frame(1, delay_s=1.0)
+    assert took < 0.8                      # the child sleeps 1 s on each chunk: its chunks were done here
     st = helper.status()
-    assert st["jobs_stolen"] >= 1 and not st["failed"]
-    # the next frame: the child is still asleep on them; its late answers land nowhere
-    assert helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local, (0.0,)) == list(range(8))
+    assert st["jobs_stolen"] > before["jobs_stolen"] and not st["failed"]
+    _frame(2)                              # the child still busy with them: this frame is done here
+    assert helper.status()["jobs_by_kind"] == st["jobs_by_kind"]
+    deadline = time.perf_counter() + 30.0  # its late answers come in and land nowhere
+    while helper._HELPER.unanswered and time.perf_counter() < deadline:
+        time.sleep(0.05)
+    _frame(3)                              # then it takes part again
+    assert helper.status()["jobs_by_kind"].get("echo", 0) > st["jobs_by_kind"].get("echo", 0)
+    assert not helper.status()["failed"]
 
 
-def test_a_child_that_answers_in_time_keeps_its_share(stealing):
+def test_a_child_that_answers_in_time_keeps_its_share(stealing, monkeypatch):
+    monkeypatch.setattr(helper, "STEAL_MIN_S", 2.0)   # a slow CI machine: a scheduling delay is not lateness
     before = _warm()
 
     def local(i):

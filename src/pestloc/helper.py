@@ -28,11 +28,12 @@ the same as one process makes (tested).
   reads its answers), while this process takes one job after another from
   the same queue. A job the child cannot do (an answer of None) is done
   here. When this process has nothing left to do while the child still
-  holds chunks (a child still starting its work on the first frame, or one
-  slowed by other load), it waits no longer than the child's last chunk
-  would take it (its own time per unit of cost in this frame), then does
-  that chunk itself; the child's late answer is ignored. A frame thus takes
-  at most about as long as in one process.
+  holds chunks (a child slowed by other load), it waits for the child's
+  last chunk at most `STEAL_AFTER` times as long as that chunk would take
+  here (its own time per unit of cost in this frame), then does the rest of
+  the child's chunks itself; the child's late answers are ignored, and the
+  next frames run here until the child has answered them all. This bounds
+  what a slow child costs a frame.
 - ``PESTLOC_WORKERS=1`` in the environment (or ``workers=1`` for one
   segmenter or locator) runs everything in one process. If the helper fails
   (it cannot start, it dies, it answers with an error or not within
@@ -49,6 +50,7 @@ from __future__ import annotations
 
 import atexit
 import hashlib
+import math
 import os
 import pickle
 import queue
@@ -120,7 +122,8 @@ def run_shared(kind: str, owner_key: tuple[str, bytes], jobs: list, costs: list[
         helper.report()                    # once, from this thread
         helper.close(kill=True)
         helper = None
-    if helper is None or not helper.ready() or not helper.lock.acquire(blocking=False):
+    if helper is None or not helper.ready() or helper.unanswered or not helper.lock.acquire(blocking=False):
+        # (a child still busy with chunks of earlier frames that were done here: this frame is done here too)
         return [local(i) for i in range(len(jobs))]
     try:
         return helper.run(kind, owner_key, jobs, costs, local, args)
@@ -405,16 +408,20 @@ class _Run:
         self.helper.jobs_stolen += len(chunk)
 
     def drain(self) -> bool:
-        """Wait (at most `TIMEOUT_S`) until the child has answered every chunk it holds; whether it did."""
+        """Send nothing more and wait (at most `TIMEOUT_S`) until the child has answered every chunk it holds
+        that was not done here; whether it did."""
         with self.cond:
-            return self.cond.wait_for(lambda: not self.sent, timeout=TIMEOUT_S)
+            self.pending.clear()
+            return self.cond.wait_for(lambda: not self._live(), timeout=TIMEOUT_S)
 
     def _wait_for_child(self) -> None:                       # with `cond` held, nothing else to do here
         """Wait for the child's last live chunk as long as it would take here, then steal it; with no
         measure of this process's speed yet, wait up to `TIMEOUT_S` (then the helper is given up)."""
         n, chunk = self._live()[-1]
         wait = float("inf")
-        if self.local_cost > 0:
+        if self.stolen:                                       # late once in this frame: do the rest here
+            wait = 0.0
+        elif self.local_cost > 0 and math.isfinite(STEAL_AFTER):
             here = self.local_s / self.local_cost * sum(self.cost[i] for i in chunk)
             wait = max(STEAL_AFTER * here, STEAL_MIN_S)
         if wait < TIMEOUT_S:
@@ -497,7 +504,7 @@ def _close_at_exit() -> None:
         h.close()
 
 
-def wait_until_ready(timeout_s: float = 60.0) -> bool:
+def wait_until_ready(timeout_s: float = 180.0) -> bool:
     """Start this process's helper (if not yet) and wait until it takes work; False if it cannot."""
     helper = _shared_helper()
     return not helper.failed and helper._ready.wait(timeout_s) and not helper.failed
@@ -532,8 +539,7 @@ def _serve() -> None:
         number, kind, key, blob, jobs, *args = msg
         try:
             mod, fn = HANDLERS[kind].split(":")
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
+            with warnings.catch_warnings(record=True) as caught:   # the child's filters: Python's defaults
                 reply = ("ok", getattr(import_module(mod), fn)(states.setdefault(kind, {}), key, blob, jobs, *args))
             if caught:                    # a warning would be lost here: the parent redoes the chunk and warns
                 reply = ("ok", [None] * len(jobs))
