@@ -13,7 +13,7 @@ the same as one process makes (tested).
 
 - The child is one ``python -P -m pestloc.helper`` per Python process,
   shared by every segmenter and locator, started on the first frame with
-  enough jobs. It takes work once it has started (about a second); frames
+  enough jobs. It takes work once it has started and warmed up (about 1.5 s); frames
   before that run in one process.
 - A job travels pickled over the child's stdin with what it reads (a seed
   and its windows of the frame, an accepted instance and the window its
