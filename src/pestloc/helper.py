@@ -550,9 +550,9 @@ def _serve() -> None:
 
 
 def _warm_up() -> None:
-    """Before the child says it is ready: import the handlers and run one small frame through `nir` and
-    the locator, so that the first chunks do not wait on imports and on loading compiled kernels (the
-    parent works alone until then)."""
+    """Before the child says it is ready: import the handlers and run one full frame holding a single drawn
+    body through `nir` and the locator, so that the first chunks do not wait on imports and on loading
+    compiled kernels (the parent works alone until then)."""
     try:
         import numpy as np
         from .pipeline import Locator
