@@ -312,11 +312,12 @@ class _Run:
     `DEPTH` chunks; each answer (on the reader thread) stores its results
     and sends the next chunk of the jobs still waiting, so the child does
     not wait on this process. This process takes one job after another from
-    the same queue; at the end it waits for the child's chunks, each at most
+    the same queue; at the end it waits for the child's last chunk at most
     `STEAL_AFTER` times as long as it would take here (at least
-    `STEAL_MIN_S`), and then does it itself (*steals* it;
-    a chunk the child answers meanwhile counts for the jobs not yet begun
-    here). On a failure the child's chunks go back into the queue.
+    `STEAL_MIN_S`), and then does it and the child's other chunks itself
+    (*steals* them; an answer to a stolen chunk still counts for its jobs
+    not yet begun here). On a failure the child's chunks go back into the
+    queue.
     """
 
     def __init__(self, helper, kind, jobs, costs, local, args, key, blob) -> None:
@@ -372,16 +373,14 @@ class _Run:
                             self.back.remove(i)
                             self.out[i] = found
                             self.helper.jobs_stolen -= 1
-                            done = self.helper.jobs_done
-                            done[self.kind] = done.get(self.kind, 0) + 1
+                            self._count_done()
                         continue
                     if found is None:
                         self.back.append(i)           # the child could not: done here
                         self.helper.jobs_back += 1
                     else:
                         self.out[i] = found
-                        done = self.helper.jobs_done
-                        done[self.kind] = done.get(self.kind, 0) + 1
+                        self._count_done()
                 if not self.helper.failed:
                     while self.pending and len(self.sent) < DEPTH:
                         if not self._send_next(NEXT_CHUNK * sum(self.cost[j] for j in self.pending)):
@@ -392,6 +391,10 @@ class _Run:
                 self.failure = "stopped" if status == "dead" else f"failed ({answer})"
                 self._take_back()
             self.cond.notify_all()
+
+    def _count_done(self) -> None:                            # with `cond` held: one job done by the child
+        done = self.helper.jobs_done
+        done[self.kind] = done.get(self.kind, 0) + 1
 
     def _take_back(self) -> None:                             # with `cond` held
         for n, chunk in self.sent:
@@ -415,13 +418,15 @@ class _Run:
             return self.cond.wait_for(lambda: not self._live(), timeout=TIMEOUT_S)
 
     def _wait_for_child(self) -> None:                       # with `cond` held, nothing else to do here
-        """Wait for the child's last live chunk as long as it would take here, then steal it; with no
-        measure of this process's speed yet, wait up to `TIMEOUT_S` (then the helper is given up)."""
+        """Wait for the child's last live chunk `STEAL_AFTER` times as long as it would take here, then steal
+        it (at once if the child was late before in this frame); with no measure of this process's speed yet,
+        or stealing off, wait up to `TIMEOUT_S` (then the helper is given up)."""
         n, chunk = self._live()[-1]
-        wait = float("inf")
         if self.stolen:                                       # late once in this frame: do the rest here
-            wait = 0.0
-        elif self.local_cost > 0 and math.isfinite(STEAL_AFTER):
+            self._steal(n, chunk)
+            return
+        wait = float("inf")
+        if self.local_cost > 0 and math.isfinite(STEAL_AFTER):
             here = self.local_s / self.local_cost * sum(self.cost[i] for i in chunk)
             wait = max(STEAL_AFTER * here, STEAL_MIN_S)
         if wait < TIMEOUT_S:
