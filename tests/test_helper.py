@@ -347,6 +347,26 @@ def test_a_child_stuck_past_the_timeout_is_given_up(stealing, monkeypatch):
     assert helper.status()["failed"]
 
 
+def test_a_stuck_child_is_given_up_only_by_the_thread_holding_it(stealing, monkeypatch):
+    """While another thread's frame holds the child, a stale chunk does not end it there: that frame runs here
+    and the child is given up by the next frame that can take it."""
+    assert helper.wait_until_ready()
+    monkeypatch.setattr(helper, "TIMEOUT_S", 0.3)
+    assert helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local, (30.0,)) == list(range(8))
+    time.sleep(0.4)
+    h = helper._HELPER
+    assert h.stale()
+    assert h.lock.acquire(blocking=False)          # another frame holds the child
+    try:
+        assert helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local) == list(range(8))
+        assert not helper.status()["failed"]
+    finally:
+        h.lock.release()
+    with pytest.warns(RuntimeWarning, match="did not answer"):
+        assert helper.run_shared("echo", ("k", b""), list(range(8)), [1.0] * 8, _slow_local) == list(range(8))
+    assert helper.status()["failed"]
+
+
 def test_a_warning_in_the_child_is_given_here(fresh_helper):
     import warnings
 

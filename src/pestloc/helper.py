@@ -116,16 +116,20 @@ def run_shared(kind: str, owner_key: tuple[str, bytes], jobs: list, costs: list[
         One worker, or fewer jobs than `min_jobs`: everything here.
     """
     helper = _shared_helper() if workers >= 2 and len(jobs) >= max(min_jobs, 1) else None
-    if helper is not None and not helper.failed and helper.stale():
-        helper.fail(f"did not answer in {TIMEOUT_S:g} s")
     if helper is not None and helper.failed:
         helper.report()                    # once, from this thread
         helper.close(kill=True)
         helper = None
-    if helper is None or not helper.ready() or helper.unanswered or not helper.lock.acquire(blocking=False):
-        # (a child still busy with chunks of earlier frames that were done here: this frame is done here too)
+    if helper is None or not helper.ready() or not helper.lock.acquire(blocking=False):
         return [local(i) for i in range(len(jobs))]
-    try:
+    try:                                   # (stale only under the lock: no other thread's frame is using it)
+        if helper.stale():
+            helper.fail(f"did not answer in {TIMEOUT_S:g} s")
+            helper.report()
+            helper.close(kill=True)
+        if helper.failed or helper.busy():
+            # (a child still busy with chunks of earlier frames that were done here: this frame is done here too)
+            return [local(i) for i in range(len(jobs))]
         return helper.run(kind, owner_key, jobs, costs, local, args)
     finally:
         helper.lock.release()
@@ -168,6 +172,7 @@ class _Helper:
         self._serial = 0                   # numbers the chunks sent; the child answers with the number
         self._known: set[str] = set()      # owner keys the child holds
         self.unanswered: dict[int, float] = {}   # message number -> when it was sent (`stale`)
+        self._unanswered_lock = threading.Lock()   # the reader thread pops it, a frame adds to it
         self._warned = False
         self.why = ""
         self.jobs_done: dict[str, int] = {}   # jobs done by the child, per kind
@@ -195,7 +200,8 @@ class _Helper:
                         self.close(kill=True)
                     self._ready.set()
                     continue
-                self.unanswered.pop(msg[0], None)
+                with self._unanswered_lock:
+                    self.unanswered.pop(msg[0], None)
                 run = self._run
                 if run is not None:
                     run.answered(*msg)
@@ -235,8 +241,14 @@ class _Helper:
     def stale(self) -> bool:
         """Whether a chunk sent more than `TIMEOUT_S` ago is still unanswered (one that a frame did itself
         and left behind, see `_Run.go`): the child is stuck."""
-        oldest = min(list(self.unanswered.values()), default=None)
+        with self._unanswered_lock:
+            oldest = min(self.unanswered.values(), default=None)
         return oldest is not None and time.perf_counter() - oldest > TIMEOUT_S
+
+    def busy(self) -> bool:
+        """Whether any chunk sent is still unanswered."""
+        with self._unanswered_lock:
+            return bool(self.unanswered)
 
     def fail(self, why: str) -> None:
         """Stop using the child; `report` warns about it."""
@@ -278,7 +290,8 @@ class _Helper:
         returns its number (the child's answer carries it)."""
         data = pickle.dumps((self._serial + 1, *msg), protocol=_PROTOCOL)
         self._serial += 1
-        self.unanswered[self._serial] = time.perf_counter()
+        with self._unanswered_lock:
+            self.unanswered[self._serial] = time.perf_counter()
         self._outbox.put(data)
         return self._serial
 
