@@ -80,8 +80,9 @@ def test_batch_keeps_going_past_a_bad_pair(tmp_path, data, capsys):
 
 
 @pytest.mark.parametrize("case", ["missing", "sizes", "calib_size", "bad_calib", "depth", "segmenter", "extr",
-                                  "length"])
-def test_bad_input_one_line(tmp_path, data, capsys, case):
+                                  "length", "nan_calib", "inf_depth", "nan_extr", "rough_extr", "out_is_dir",
+                                  "csv_is_dir", "hsv_on_grey", "workers_env", "z_tolerance"])
+def test_bad_input_one_line(tmp_path, data, capsys, monkeypatch, case):
     _, dirs = data
     d = dirs[0]
     left, right, calib = d / "left.png", d / "right.png", d / "calib.json"
@@ -113,6 +114,38 @@ def test_bad_input_one_line(tmp_path, data, capsys, case):
         e = tmp_path / "e.json"
         e.write_text(json.dumps({"format": "pestloc.extrinsics/1", "robot_from_camera": [[1, 2], [3, 4]]}))
         extra, needles = ["--extrinsics", str(e)], ("4x4",)
+    elif case == "nan_calib":                    # a NaN principal point: refused, not a traceback later
+        c = json.loads(calib.read_text())
+        c["left"]["K"][0][2] = float("nan")
+        calib = tmp_path / "c.json"
+        calib.write_text(json.dumps(c))
+        needles = ("finite",)
+    elif case == "inf_depth":                    # accepted before, and silently found nothing
+        extra, needles = ["--depth-range-mm", "400", "inf"], ("depth_range_mm",)
+    elif case == "z_tolerance":
+        extra, needles = ["--z-tolerance-mm", "nan"], ("z_tolerance_mm",)
+    elif case in ("nan_extr", "rough_extr"):
+        M = np.eye(4)
+        if case == "nan_extr":                   # accepted before: fire true with a null robot point
+            M[0, 3] = float("nan")
+        else:                                    # a 30 degree turn written to 4 decimals: refused, saying why
+            c, sn = round(np.cos(np.pi / 6), 4), round(np.sin(np.pi / 6), 4)
+            M[:2, :2] = [[c, -sn], [sn, c]]
+        e = tmp_path / "e.json"
+        e.write_text(json.dumps({"format": "pestloc.extrinsics/1", "robot_from_camera":
+                                 [[None if np.isnan(v) else v for v in row] for row in M.tolist()]}))
+        extra, needles = ["--extrinsics", str(e)], (("finite",) if case == "nan_extr" else ("off by", "digits"))
+    elif case == "out_is_dir":
+        (tmp_path / "r.json").mkdir()
+        needles = ("is a folder",)
+    elif case == "csv_is_dir":
+        (tmp_path / "t.csv").mkdir()
+        extra, needles = ["--csv", str(tmp_path / "t.csv")], ("is a folder",)
+    elif case == "hsv_on_grey":
+        extra, needles = ["--segmenter", "hsv"], ("colour",)
+    elif case == "workers_env":
+        monkeypatch.setenv("PESTLOC_WORKERS", "abc")
+        needles = ("PESTLOC_WORKERS",)
     rc = main(["locate", str(left), str(right), "--calib", str(calib), "--out", str(tmp_path / "r.json"), *extra])
     assert rc == 2
     _one_line_error(capsys, *needles)
@@ -120,13 +153,29 @@ def test_bad_input_one_line(tmp_path, data, capsys, case):
 
 def test_batch_of_scene_folders_names_results_by_folder(tmp_path, data):
     root, dirs = data
-    out = tmp_path / "out"
+    out, ann = tmp_path / "out", tmp_path / "ann"
     rc = main(["locate", str(root / "scene_*" / "left.png"), str(root / "scene_*" / "right.png"),
-               "--calib", str(dirs[0] / "calib.json"), "--out", str(out)])
+               "--calib", str(dirs[0] / "calib.json"), "--out", str(out), "--annotate", str(ann)])
     assert rc == 0
     pairs = json.loads((out / "summary.json").read_text())["pairs"]
     assert [p["result"] for p in pairs] == [f"{d.name}_left.json" for d in dirs]
     assert all(p["left_image"].endswith(f"{d.name}/left.png") for p, d in zip(pairs, dirs))
+    # the annotated images are named as the results, one pair each (they overwrote each other before)
+    assert sorted(f.name for f in ann.iterdir()) == sorted(f"{d.name}_left_{side}_annotated.png"
+                                                           for d in dirs for side in ("left", "right"))
+
+
+def test_one_pair_whose_names_hold_glob_characters(tmp_path, data):
+    """Two files are one pair, whatever their names: "left[1].png" is not a pattern here."""
+    _, dirs = data
+    d = dirs[0]
+    shutil.copy(d / "left.png", tmp_path / "left[1].png")
+    shutil.copy(d / "right.png", tmp_path / "right[1].png")
+    out = tmp_path / "r.json"
+    rc = main(["locate", str(tmp_path / "left[1].png"), str(tmp_path / "right[1].png"),
+               "--calib", str(d / "calib.json"), "--out", str(out)])
+    assert rc == 0 and out.is_file()
+    assert json.loads(out.read_text())["format"] == "pestloc.result/1"
 
 
 def test_usage_error_is_not_a_traceback(capsys):

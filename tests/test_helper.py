@@ -10,6 +10,7 @@ import json
 import time
 
 from pestloc import helper, match_jobs
+from pestloc.errors import InputError
 from pestloc.pipeline import Locator
 from pestloc.rectification import StereoRig
 from pestloc.results import to_result_dict
@@ -144,7 +145,7 @@ def test_workers_from_the_environment(monkeypatch, value, expected):
 @pytest.mark.parametrize("value", ["0", "two", "-1"])
 def test_bad_workers_are_refused(monkeypatch, value):
     monkeypatch.setenv("PESTLOC_WORKERS", value)
-    with pytest.raises(ValueError, match="PESTLOC_WORKERS"):
+    with pytest.raises(InputError, match="PESTLOC_WORKERS"):      # the CLI's one-line error, not a traceback
         helper.default_workers()
     with pytest.raises(ValueError, match="workers"):
         NirSegmenter(scale=SCALE, workers=0)

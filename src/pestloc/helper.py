@@ -64,6 +64,8 @@ from pathlib import Path
 from importlib import import_module
 from typing import Any, Callable
 
+from .errors import InputError
+
 TIMEOUT_S = 30.0        # an answer later than this: the helper is given up
 DEPTH = 2               # chunks the child holds at a time
 FIRST_CHUNK = 0.2       # the child's first chunks: this share of the frame's estimated cost each
@@ -81,9 +83,9 @@ def default_workers() -> int:
         try:
             n = int(env)
         except ValueError:
-            raise ValueError(f"PESTLOC_WORKERS must be a whole number, got {env!r}") from None
+            raise InputError(f"PESTLOC_WORKERS must be a whole number, got {env!r}") from None
         if n < 1:
-            raise ValueError(f"PESTLOC_WORKERS must be at least 1, got {n}")
+            raise InputError(f"PESTLOC_WORKERS must be at least 1, got {n}")
         return min(n, 2)
     return 2 if (os.cpu_count() or 1) >= 2 else 1
 

@@ -183,7 +183,11 @@ def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
 def write_json(path: str | os.PathLike, obj: Any) -> None:
     path = Path(path)
     _ensure_parent(path)
-    path.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    text = json.dumps(obj, indent=2, default=_json_default) + "\n"
+    try:
+        path.write_text(text)
+    except OSError as e:
+        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -235,9 +239,13 @@ def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
         M = np.array(d["robot_from_camera"], dtype=float)
     except (KeyError, TypeError, ValueError):
         raise InputError(f"{path}: needs robot_from_camera as a 4x4 list") from None
-    if M.shape != (4, 4) or not np.allclose(M[3], [0, 0, 0, 1]) or \
+    if M.shape != (4, 4) or not np.isfinite(M).all():
+        raise InputError(f"{path}: robot_from_camera must be a 4x4 transform of finite numbers")
+    if not np.allclose(M[3], [0, 0, 0, 1]) or \
             not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(M[:3, :3]) <= 0:
-        raise InputError(f"{path}: robot_from_camera must be a 4x4 rigid transform")
+        off = float(np.abs(M[:3, :3] @ M[:3, :3].T - np.eye(3)).max())
+        raise InputError(f"{path}: robot_from_camera must be a 4x4 rigid transform (bottom row 0 0 0 1, a "
+                         f"rotation with R R^T = I to 1e-6: off by {off:.1e}; write it with more digits)")
     return M
 
 

@@ -24,6 +24,7 @@ body's 3D tangent (the definition of the strike point in INTERFACES.md).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -125,7 +126,7 @@ class LocatorConfig:
         if self.max_narrow_section is not None and not self.max_narrow_section > 0:
             raise ValueError(f"`max_narrow_section` must be > 0 or None, got {self.max_narrow_section}")
         z0, z1 = self.depth_range_mm
-        if not (0 < z0 < z1):
+        if not (0 < z0 < z1 < math.inf):
             raise ValueError(f"`depth_range_mm` must satisfy 0 < min < max, got {self.depth_range_mm}")
         if self.workspace_mm is not None:
             x0, x1, y0, y1 = self.workspace_mm
@@ -135,7 +136,7 @@ class LocatorConfig:
             raise ValueError("`centroid_margin_px` and `centroid_sigma_px` must be > 0")
         if self.depth_correction not in ("radius", "none"):
             raise ValueError(f"depth_correction must be one of ['none', 'radius'], got {self.depth_correction!r}")
-        if self.z_tolerance_mm <= 0:
+        if not 0 < self.z_tolerance_mm < math.inf:
             raise ValueError(f"`z_tolerance_mm` must be > 0, got {self.z_tolerance_mm}")
         lo, hi = self.continuation_range
         if not (0 < lo < hi):
@@ -215,7 +216,7 @@ class Locator:
         self.workspace_mm = config.workspace_mm or self._default_workspace()
         if robot_from_camera is not None:
             M = np.asarray(robot_from_camera, float)
-            if M.shape != (4, 4) or not np.allclose(M[3], [0, 0, 0, 1]) or \
+            if M.shape != (4, 4) or not np.isfinite(M).all() or not np.allclose(M[3], [0, 0, 0, 1]) or \
                     not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(M[:3, :3]) <= 0:
                 raise ValueError("`robot_from_camera` must be a 4x4 rigid transform")
             robot_from_camera = M

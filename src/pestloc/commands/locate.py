@@ -80,6 +80,9 @@ def locate_pair(locator, left: Path, right: Path, *, truth: bool = False) -> tup
     t0 = time.perf_counter()
     L, R = io.read_image(left), io.read_image(right)
     decode_ms = 1e3 * (time.perf_counter() - t0)
+    from ..segmentation.hsv import HsvSegmenter
+    if isinstance(locator.segmenter, HsvSegmenter) and L.ndim != 3:
+        raise InputError(f"--segmenter hsv needs colour images; {left} is grey (for NIR images use nir)")
     instances = right_instances = None
     if truth:
         from ..segmentation.truth import TruthSegmenter
@@ -107,7 +110,11 @@ def locate(
                                   "nir-thresholds (nir with its hand-set thresholds, the default before "
                                   "session 20), maskrcnn, otsu, hsv or truth (the scene's left_instances.png); "
                                   "nir-learned is nir."),
-    depth_range_mm: tuple[float, float] = typer.Option((400.0, 600.0), "--depth-range-mm"),
+    depth_range_mm: tuple[float, float] = typer.Option(
+        (400.0, 600.0), "--depth-range-mm",
+        help="ZMIN ZMAX, mm: where larvae can lie. It bounds the disparity search, and the segmenters' size "
+             "limits come from it, so keep it as tight as the rig allows (a range far wider than the scene's "
+             "can let a crossing pair through as one oversized candidate, which is then rejected)."),
     workspace_mm: tuple[float, float, float, float] = typer.Option(
         None, "--workspace-mm", help="XMIN XMAX YMIN YMAX in the left camera frame, mm."),
     z_tolerance_mm: float = typer.Option(2.0, "--z-tolerance-mm", help="Laser depth of focus, mm."),
@@ -150,10 +157,16 @@ def locate(
                                    centroid_search, continuation_check, nir_acceptance, edge_refiner,
                                    max_body_length_mm, max_narrow_section)
     lp, rp = Path(left), Path(right)
-    many = any(c in left + right for c in "*?[") or lp.is_dir() or rp.is_dir()
+    # two files are one pair, even if their names hold glob characters ("left[1].png")
+    many = not (lp.is_file() and rp.is_file()) and (any(c in left + right for c in "*?[") or lp.is_dir()
+                                                    or rp.is_dir())
     if workers is not None or not many:
         set_workers(locator, workers or 1)
+    if csv_out is not None and csv_out.is_dir():
+        raise InputError(f"--csv {csv_out} is a folder; give a file name")
     if not many:
+        if out.is_dir():
+            raise InputError(f"--out {out} is a folder; for one pair give a file name (RESULT.json)")
         result, det, imgs = locate_pair(locator, lp, rp, truth=truth)
         io.write_json(out, result)
         if csv_out:
@@ -169,7 +182,12 @@ def locate(
         raise InputError(f"no left images found for {left!r}")
     if len(lefts) != len(rights):
         raise InputError(f"{len(lefts)} left images but {len(rights)} right images")
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} is a file; for many pairs give a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot make the folder {out}: {e.strerror or e}") from None
     names = _result_names(lefts)
     pairs, results, failed = [], [], 0
     with progress_bar("locating", len(lefts)) as advance:
@@ -180,8 +198,8 @@ def locate(
                 io.write_json(out / name, result)
                 entry["result"] = name
                 results.append(result)
-                if annotate:
-                    write_annotations(annotate, a.stem, det, *imgs)
+                if annotate:                   # named as the result (scene_NNN/left.png: scene_NNN_left)
+                    write_annotations(annotate, Path(name).stem, det, *imgs)
             except PestLocError as e:
                 entry["error"] = str(e).splitlines()[0]
                 failed += 1
@@ -206,6 +224,13 @@ def _result_names(lefts: list[Path]) -> list[str]:
 
 
 def write_csv(path: Path, results: list[dict]) -> None:
+    try:
+        _write_csv(path, results)
+    except OSError as e:
+        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
+
+
+def _write_csv(path: Path, results: list[dict]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     cols = ["left_image", "id", "x_mm", "y_mm", "z_mm", "sigma_x_mm", "sigma_y_mm", "sigma_z_mm",
             "left_x_px", "left_y_px", "right_x_px", "right_y_px", "disparity_px", "body_width_mm",

@@ -73,7 +73,7 @@ def _parse_settings(items: list[str], cfg) -> dict:
 def synth(
     out: Path = typer.Option(..., "--out", help="Output folder (created)."),
     scenes: int = typer.Option(10, "--scenes", help="Number of stereo scenes."),
-    seed: int = typer.Option(0, "--seed", help="Dataset seed; scene i uses default_rng([seed, i])."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed; scene i uses default_rng(\\[seed, i])."),
     difficulty: str = typer.Option("default", "--difficulty", help="easy, default or hard."),
     roi: tuple[int, int, int, int] = typer.Option(None, "--roi", help="Sensor window X Y W H (pixels)."),
     chessboards: int = typer.Option(0, "--chessboards", help="Also render K stereo chessboard pairs."),
