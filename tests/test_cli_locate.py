@@ -165,6 +165,36 @@ def test_batch_of_scene_folders_names_results_by_folder(tmp_path, data):
                                                            for d in dirs for side in ("left", "right"))
 
 
+def test_locate_with_opencv_stereo_calib_files(tmp_path, data):
+    """The two files OpenCV's stereo_calib sample writes (no image size in them): the size comes from the images,
+    and the targets are those of the same calibration in JSON."""
+    import cv2
+    _, dirs = data
+    d = dirs[0]
+    cal = io.read_calibration(d / "calib.json")
+    fs = cv2.FileStorage(str(tmp_path / "intrinsics.yml"), cv2.FILE_STORAGE_WRITE)
+    for k, v in (("M1", cal.left.K), ("D1", cal.left.dist), ("M2", cal.right.K), ("D2", cal.right.dist)):
+        fs.write(k, np.asarray(v, float).reshape(1, -1) if k.startswith("D") else np.asarray(v, float))
+    fs.release()
+    fs = cv2.FileStorage(str(tmp_path / "extrinsics.yml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("R", np.asarray(cal.R, float))
+    fs.write("T", np.asarray(cal.T, float).reshape(3, 1))
+    fs.release()
+    with pytest.raises(Exception, match="image_size"):
+        io.read_calibration(tmp_path / "intrinsics.yml")
+    outs = {}
+    for name, c in (("json", d / "calib.json"), ("yml", tmp_path / "intrinsics.yml")):
+        outs[name] = tmp_path / f"{name}.json"
+        assert main(["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(c),
+                     "--out", str(outs[name]), "--workers", "1"]) == 0
+    a, b = (json.loads(outs[k].read_text())["targets"] for k in ("json", "yml"))
+    assert a and len(a) == len(b) and any(t["xyz_mm"] for t in a)
+    for ta, tb in zip(a, b):
+        assert (ta["xyz_mm"] is None) == (tb["xyz_mm"] is None) and ta["fire"] == tb["fire"]
+        if ta["xyz_mm"] is not None:
+            assert ta["xyz_mm"] == pytest.approx(tb["xyz_mm"], abs=2e-3)
+
+
 def test_one_pair_whose_names_hold_glob_characters(tmp_path, data):
     """Two files are one pair, whatever their names: "left[1].png" is not a pattern here."""
     _, dirs = data

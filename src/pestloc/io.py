@@ -64,11 +64,14 @@ def calibration_from_dict(d: dict[str, Any], *, source: str = "calibration") -> 
         raise CalibrationError(f"{source}: {e}") from None
 
 
-def read_calibration(path: str | os.PathLike, extrinsics: str | os.PathLike | None = None) -> StereoCalibration:
+def read_calibration(path: str | os.PathLike, extrinsics: str | os.PathLike | None = None, *,
+                     image_size: tuple[int, int] | None = None) -> StereoCalibration:
     """Read a calibration: our JSON, or OpenCV YAML/XML (``M1 D1 M2 D2 R T``).
 
     OpenCV's stereo_calib sample writes intrinsics and extrinsics to two
     files; pass the second as `extrinsics`, or give one file holding all six.
+    It writes no image size: an OpenCV file without ``image_size`` takes
+    `image_size` (``(width, height)`` of the images it is used with) if given.
     """
     path = Path(path)
     if not path.is_file():
@@ -81,10 +84,11 @@ def read_calibration(path: str | os.PathLike, extrinsics: str | os.PathLike | No
         if not isinstance(d, dict):
             raise CalibrationError(f"{path}: expected a JSON object")
         return calibration_from_dict(d, source=str(path))
-    return _read_opencv_calibration(path, Path(extrinsics) if extrinsics else None)
+    return _read_opencv_calibration(path, Path(extrinsics) if extrinsics else None, image_size)
 
 
-def _read_opencv_calibration(path: Path, extrinsics: Path | None) -> StereoCalibration:
+def _read_opencv_calibration(path: Path, extrinsics: Path | None,
+                             image_size: tuple[int, int] | None = None) -> StereoCalibration:
     nodes: dict[str, np.ndarray] = {}
     size = None
     for p in [path] + ([extrinsics] if extrinsics else []):
@@ -109,13 +113,16 @@ def _read_opencv_calibration(path: Path, extrinsics: Path | None) -> StereoCalib
     if extrinsics is None and ("R" not in nodes or "T" not in nodes):
         sibling = path.with_name("extrinsics" + path.suffix)
         if sibling.is_file() and sibling != path:
-            return _read_opencv_calibration(path, sibling)
+            return _read_opencv_calibration(path, sibling, image_size)
     missing = [k for k in ("M1", "D1", "M2", "D2", "R", "T") if k not in nodes]
     if missing:
         raise CalibrationError(f"{path}: OpenCV calibration lacks {', '.join(missing)} "
                                "(pass the extrinsics file too)")
+    if size is None and image_size is not None:
+        size = tuple(int(v) for v in image_size)
     if size is None:
-        raise CalibrationError(f"{path}: OpenCV calibration has no image_size; pestloc needs it")
+        raise CalibrationError(f"{path}: OpenCV calibration has no image_size; pestloc needs it "
+                               "(add `image_size: [W, H]`, or give the images it is for)")
     try:
         return StereoCalibration(size, Camera(nodes["M1"], nodes["D1"].ravel()),
                                  Camera(nodes["M2"], nodes["D2"].ravel()), nodes["R"], nodes["T"].ravel())

@@ -31,7 +31,7 @@ def set_workers(locator, workers: int) -> None:
 def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                   centroid_search: bool = False, continuation_check: bool = False, nir_acceptance: str | None = None,
                   edge_refiner: str | None = None, max_body_length_mm: float = 40.0,
-                  max_narrow_section: float | None = None):
+                  max_narrow_section: float | None = None, size_from: Path | None = None):
     from ..pipeline import Locator, LocatorConfig
     from ..rectification import StereoRig
     from ..segmentation import available
@@ -43,7 +43,7 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         raise InputError("--edge-refiner must be 'shipped', 'none' or a file")
     if edge_refiner is not None and segmenter not in ("maskrcnn", "nir", "nir-learned", "nir-thresholds"):
         raise InputError(f"--edge-refiner is for --segmenter maskrcnn or nir, not {segmenter}")
-    rig = StereoRig.from_calibration(io.read_calibration(calib))
+    rig = StereoRig.from_calibration(io.read_calibration(calib, image_size=_opencv_size(calib, size_from)))
     try:
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
                             workspace_mm=tuple(workspace_mm) if workspace_mm else None,
@@ -74,6 +74,18 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         seg = MaskRcnnSegmenter(config=MaskRcnnConfig(edge_refiner=choice),
                                 scale=ScaleHint(rig.calibration.left.fx, cfg.depth_range_mm))
     return Locator(rig, segmenter=seg, config=cfg, robot_from_camera=robot), segmenter == "truth"
+
+
+def _opencv_size(calib: Path, image: Path | None) -> tuple[int, int] | None:
+    """``(width, height)`` of `image` for an OpenCV calibration file, which may lack the size (OpenCV's
+    stereo_calib sample writes none); None for our JSON, which has it."""
+    if image is None or Path(calib).suffix.lower() == ".json" or not Path(image).is_file():
+        return None
+    try:
+        h, w = io.read_image(image).shape[:2]
+    except PestLocError:
+        return None                        # the pair's own read says what is wrong with it
+    return w, h
 
 
 def locate_pair(locator, left: Path, right: Path, *, truth: bool = False) -> tuple[dict, object, tuple]:
@@ -153,10 +165,11 @@ def locate(
              "PESTLOC_WORKERS or 2 with two or more CPUs."),
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
+    lp, rp = Path(left), Path(right)
+    first = lp if lp.is_file() else next(iter(io.list_images(left)), None)
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                                    centroid_search, continuation_check, nir_acceptance, edge_refiner,
-                                   max_body_length_mm, max_narrow_section)
-    lp, rp = Path(left), Path(right)
+                                   max_body_length_mm, max_narrow_section, size_from=first)
     # two files are one pair, even if their names hold glob characters ("left[1].png")
     many = not (lp.is_file() and rp.is_file()) and (any(c in left + right for c in "*?[") or lp.is_dir()
                                                     or rp.is_dir())
