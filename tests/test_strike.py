@@ -371,6 +371,54 @@ def test_curled_point_on_the_body(kwargs):
         assert abs((ang - opposite + 180) % 360 - 180) < 15
 
 
+def render_closed_ring(radius_px: float, width_px: float, junction_deg: float,
+                       inner_pinch_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """A curled larva whose rounded head and tail meet at `junction_deg`: discs of the body's width swept
+    along the circle from just past the junction round to just before it, so the two end caps overlap and
+    leave a notch in the outline. At `inner_pinch_deg` the ring is narrower from the inside only (a mask
+    whose inner rim bulges), so that there the ring is narrowest but its outer outline stays round."""
+    h = w = int(2 * radius_px + width_px + 10)
+    yy, xx = np.mgrid[0:h, 0:w]
+    cx, cy = w / 2 + 0.3, h / 2 + 0.2
+    mask = np.zeros((h, w), bool)
+    gap = math.degrees(1.2 * width_px / 2 / radius_px)          # the caps' centres 1.2 half-widths apart
+    for a in np.arange(junction_deg + gap / 2, junction_deg + 360 - gap / 2 + 1e-9, 1.0):
+        px, py = cx + radius_px * math.cos(math.radians(a)), cy + radius_px * math.sin(math.radians(a))
+        mask |= np.hypot(xx - px, yy - py) <= width_px / 2
+    r = np.hypot(xx - cx, yy - cy)
+    ang = np.degrees(np.arctan2(yy - cy, xx - cx)) % 360
+    d = np.abs((ang - inner_pinch_deg + 180) % 360 - 180)
+    mask &= r >= radius_px - width_px / 2 + 0.45 * width_px * np.exp(-(d / 10) ** 2)
+    return mask, np.array([cx, cy])
+
+
+@pytest.mark.parametrize("junction_deg, pinch_deg", [(0, 120), (75, 250), (200, 330)])
+def test_a_closed_ring_closes_at_the_notch_between_head_and_tail(junction_deg, pinch_deg):
+    """The point is opposite the notch where head and tail meet, not opposite the ring's narrowest place."""
+    mask, centre = render_closed_ring(32, 18, junction_deg, pinch_deg)
+    assert ndimage_holes(mask) == 1
+
+    def angle(sp):
+        return math.degrees(math.atan2(sp.point_xy[1] - centre[1], sp.point_xy[0] - centre[0]))
+
+    def off(a, b):
+        return abs((a - b + 180) % 360 - 180)
+    sp = strike_point(mask)
+    assert "curled" in sp.flags and inside(mask, sp.point_xy)
+    assert off(angle(sp), junction_deg + 180) < 15
+    old = strike_point(mask, StrikeConfig(ring_closing="narrowest"))   # the rule before: opposite the pinch
+    assert off(angle(old), pinch_deg + 180) < 15
+    # no notch deep enough (a round ring pinched from inside): the narrowest place decides, as before
+    assert strike_point(mask, StrikeConfig(min_notch_over_width=0.5)).point_xy == pytest.approx(old.point_xy)
+
+
+def test_ring_closing_options_are_checked():
+    with pytest.raises(ValueError, match="ring_closing"):
+        StrikeConfig(ring_closing="widest")
+    with pytest.raises(ValueError, match="min_notch_over_width"):
+        StrikeConfig(min_notch_over_width=-1.0)
+
+
 def test_pinhole_is_not_a_curl():
     mask, _ = render_tube_2d(2, 14, 120)
     x, y = np.round(strike_point(mask).point_xy).astype(int)

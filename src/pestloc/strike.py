@@ -37,7 +37,10 @@ Flags (never silent failure):
 - ``curled``: the mask has a hole (the skeleton is a loop). The body path is
   then the tail, if the skeleton has one, followed by the loop traversed once
   from where the ring closes: the tail's junction, or for a bare ring the
-  narrowest point of the ring (where head and tail touch). The strike point
+  notch in its outer outline where the rounded head and tail meet (the
+  deepest convexity defect, if at least ``min_notch_over_width`` body widths
+  deep; ``ring_closing="narrowest"``, or no such notch: the narrowest point
+  of the ring, the rule before session 28). The strike point
   is the arc-length midpoint of that path, on the body, never in the ring's
   hole (every ``skeleton_midpoint`` result is checked to lie on the mask,
   else the nearest skeleton pixel on the mask is used).
@@ -72,6 +75,7 @@ __all__ = ["RULES", "StrikeConfig", "StrikePoint2D", "body_path", "chain_length"
 
 RULES = ("skeleton_midpoint", "min_enclosing_circle", "centroid")
 _ARCLENGTHS = ("smoothed", "freeman")
+_RING_CLOSINGS = ("notch", "narrowest")
 _SIDES = ("left", "right", "top", "bottom")
 _PAD = 3
 SQRT2 = math.sqrt(2.0)
@@ -103,6 +107,13 @@ class StrikeConfig:
     min_hole_over_width : float
         Holes whose equivalent diameter is below this fraction of the body
         width are filled before thinning (segmentation pin-holes, not a curl).
+    ring_closing : {"notch", "narrowest"}
+        Where a bare ring (a curled larva whose head touches its tail) is
+        taken to close: the deepest notch of its outer outline (at least
+        ``min_notch_over_width`` body widths deep, else the narrowest point),
+        or the narrowest point of the ring.
+    min_notch_over_width : float
+        The shallowest notch, in body widths, that ``"notch"`` takes.
     """
 
     rule: Literal["skeleton_midpoint", "min_enclosing_circle", "centroid"] = "skeleton_midpoint"
@@ -113,6 +124,8 @@ class StrikeConfig:
     centre_across: bool = True
     min_length_over_width: float = 2.0
     min_hole_over_width: float = 0.5
+    ring_closing: Literal["notch", "narrowest"] = "notch"
+    min_notch_over_width: float = 0.08
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
@@ -121,7 +134,9 @@ class StrikeConfig:
             raise ValueError(f"thinning must be one of {sorted(THIN_METHODS)}, got {self.thinning!r}")
         if self.arclength not in _ARCLENGTHS:
             raise ValueError(f"arclength must be one of {sorted(_ARCLENGTHS)}, got {self.arclength!r}")
-        for name in ("smoothing_sigma_px", "min_length_over_width", "min_hole_over_width"):
+        if self.ring_closing not in _RING_CLOSINGS:
+            raise ValueError(f"ring_closing must be one of {sorted(_RING_CLOSINGS)}, got {self.ring_closing!r}")
+        for name in ("smoothing_sigma_px", "min_length_over_width", "min_hole_over_width", "min_notch_over_width"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"`{name}` must be finite and >= 0, got {value!r}")
@@ -320,8 +335,11 @@ def _longest_path(g, nodes: NDArray[np.int64]) -> list[int]:
     return _backtrack(pred, a, b)
 
 
-def _curled_path(g, edt_at: NDArray[np.float64]) -> list[int]:
-    """Tail (if any) + loop once from where the ring closes; node ids."""
+def _curled_path(g, edt_at: NDArray[np.float64], notch_d: NDArray[np.float64] | None = None) -> list[int]:
+    """Tail (if any) + loop once from where the ring closes; node ids.
+
+    A bare ring closes at the node nearest to its outline's notch (``notch_d``: each node's distance to
+    it), or without one at its narrowest node (least ``edt_at``)."""
     n = g.shape[0]
     deg = np.diff(g.indptr)
     alive = np.ones(n, dtype=bool)
@@ -362,6 +380,8 @@ def _curled_path(g, edt_at: NDArray[np.float64]) -> list[int]:
                 best = (d[far], root, [int(ids[k]) for k in _backtrack(pred, r, far)][::-1])
         closing = int(best[1])
         tail = best[2][:-1]
+    elif notch_d is not None:
+        closing = int(core[np.argmin(notch_d[core])])
     else:
         closing = int(core[np.argmin(edt_at[core])])
     sub = g[alive][:, alive]
@@ -448,9 +468,10 @@ def _simple_path(skel):
 
 
 def _body_path(skel: NDArray[np.bool_], edt: NDArray[np.float32],
-               curled: bool) -> tuple[NDArray[np.float64], bool]:
+               curled: bool, notch_xy: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], bool]:
     """Ordered ``(x, y)`` pixels of the body path through ``skel`` and whether it is a bare
-    ring (curled, no tail). A simple path is walked; anything else goes through the graph."""
+    ring (curled, no tail; it closes nearest to `notch_xy` if given). A simple path is walked;
+    anything else goes through the graph."""
     if not curled:
         rc = _simple_path(skel)
         if rc.shape[0]:
@@ -460,7 +481,9 @@ def _body_path(skel: NDArray[np.bool_], edt: NDArray[np.float32],
     biggest = np.flatnonzero(comp == np.argmax(np.bincount(comp)))
     if curled:
         sub = g[biggest][:, biggest]
-        order = [int(biggest[k]) for k in _curled_path(sub, edt[rows, cols].astype(float)[biggest])]
+        notch_d = (None if notch_xy is None
+                   else np.hypot(cols[biggest] - notch_xy[0], rows[biggest] - notch_xy[1]))
+        order = [int(biggest[k]) for k in _curled_path(sub, edt[rows, cols].astype(float)[biggest], notch_d)]
     else:
         order = _longest_path(g, biggest)
     pix = np.column_stack([cols[order], rows[order]]).astype(float)
@@ -623,7 +646,9 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
         flags.append("curled")
 
     skel_p = thin(pm, config.thinning)
-    pix, closed = _body_path(skel_p, edt, curled)  # padded frame
+    notch = (_outline_notch(pm, config.min_notch_over_width * width0)
+             if curled and config.ring_closing == "notch" else None)
+    pix, closed = _body_path(skel_p, edt, curled, notch)  # padded frame
     codes = _chain_code(np.diff(pix, axis=0))
     skel_len = chain_length(codes)
 
@@ -895,6 +920,30 @@ def _on_mask(mask: NDArray[np.bool_], point_xy) -> bool:
     xs, ys = ({math.floor(v + 0.5), math.ceil(v - 0.5)} for v in map(float, point_xy))
     H, W = mask.shape
     return all(0 <= y < H and 0 <= x < W and mask[y, x] for x in xs for y in ys)
+
+
+def _outline_notch(mask: NDArray[np.bool_], min_depth_px: float) -> NDArray[np.float64] | None:
+    """``(x, y)`` of the deepest notch in the outer outline of `mask` (its deepest convexity defect), or
+    None if none is `min_depth_px` deep. On a ring whose head touches its tail, the two rounded ends
+    leave such a notch where they meet."""
+    cnts, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cnts:
+        return None
+    c = max(cnts, key=len)
+    if len(c) < 8:
+        return None
+    try:
+        hull = cv2.convexHull(c, returnPoints=False)
+        defects = cv2.convexityDefects(c, hull)
+    except cv2.error:                      # a hull that is not monotonic (a self-touching outline)
+        return None
+    if defects is None or not len(defects):
+        return None
+    defects = defects.reshape(-1, 4)       # (start, end, farthest point, depth * 256)
+    k = int(np.argmax(defects[:, 3]))
+    if defects[k, 3] / 256.0 < max(min_depth_px, 1.0):
+        return None
+    return c[defects[k, 2], 0].astype(float)
 
 
 def _has_tail(order: list[int], g) -> bool:
