@@ -81,7 +81,7 @@ def test_batch_keeps_going_past_a_bad_pair(tmp_path, data, capsys):
 
 @pytest.mark.parametrize("case", ["missing", "sizes", "calib_size", "bad_calib", "depth", "segmenter", "extr",
                                   "length", "nan_calib", "inf_depth", "nan_extr", "rough_extr", "out_is_dir",
-                                  "csv_is_dir", "hsv_on_grey", "workers_env", "z_tolerance"])
+                                  "csv_is_dir", "hsv_on_grey", "workers_env", "z_tolerance", "near_depth"])
 def test_bad_input_one_line(tmp_path, data, capsys, monkeypatch, case):
     _, dirs = data
     d = dirs[0]
@@ -120,6 +120,8 @@ def test_bad_input_one_line(tmp_path, data, capsys, monkeypatch, case):
         calib = tmp_path / "c.json"
         calib.write_text(json.dumps(c))
         needles = ("finite",)
+    elif case == "near_depth":                   # disparities far wider than the image: accepted before
+        extra, needles = ["--depth-range-mm", "1", "2"], ("disparities",)
     elif case == "inf_depth":                    # accepted before, and silently found nothing
         extra, needles = ["--depth-range-mm", "400", "inf"], ("depth_range_mm",)
     elif case == "z_tolerance":

@@ -54,6 +54,12 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
                                                 else max_narrow_section or None))
     except ValueError as e:
         raise InputError(str(e)) from None
+    d_lo, d_hi = rig.disparity_range_px(cfg.depth_range_mm)
+    extent = max(rig.image_size_wh)               # along the baseline, a horizontal or a vertical rig
+    if d_lo >= extent or d_hi < 1:
+        raise InputError(f"--depth-range-mm {cfg.depth_range_mm[0]:g} {cfg.depth_range_mm[1]:g} gives disparities of "
+                         f"{d_lo:.0f}-{d_hi:.0f} px on {rig.image_size_wh[0]}x{rig.image_size_wh[1]} images: no larva "
+                         "there is seen by both cameras (is the range in mm?)")
     robot = io.read_extrinsics(extrinsics) if extrinsics else None
     seg = "nir" if segmenter == "truth" else segmenter
     choice = None if edge_refiner in (None, "none") else edge_refiner
