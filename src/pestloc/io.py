@@ -49,8 +49,16 @@ def calibration_from_dict(d: dict[str, Any], *, source: str = "calibration") -> 
         if d.get("units", "mm") != "mm":
             raise CalibrationError(f"{source}: units must be 'mm', got {d.get('units')!r}")
         rms_pp = d.get("rms_per_pair_px")
+        size = d["image_size"]
+        if (not isinstance(size, (list, tuple)) or len(size) != 2
+                or not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                           and np.isfinite(v) and float(v).is_integer() and v > 0 for v in size)):
+            raise CalibrationError(f"{source}: image_size must be [width, height] in whole pixels, got {size!r}")
+        for side in ("left", "right"):
+            if not isinstance(d[side], dict):
+                raise CalibrationError(f"{source}: {side!r} must be an object with K and dist")
         return StereoCalibration(
-            image_size_wh=tuple(int(v) for v in d["image_size"]),
+            image_size_wh=tuple(int(v) for v in size),
             left=Camera(np.array(d["left"]["K"], float), np.array(d["left"]["dist"], float)),
             right=Camera(np.array(d["right"]["K"], float), np.array(d["right"]["dist"], float)),
             R=np.array(d["R"], float), T=np.array(d["T"], float),

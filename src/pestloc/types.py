@@ -41,6 +41,8 @@ class Camera:
             raise ValueError(f"`K` must have shape (3, 3), got {K.shape}")
         if not (np.isfinite(K).all() and np.isfinite(dist).all()):
             raise ValueError("`K` and `dist` must be finite (no NaN or infinity)")
+        if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+            raise ValueError(f"`K` must be a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
         if not (K[0, 0] > 0 and K[1, 1] > 0):
             raise ValueError(f"`K` must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
         if dist.size not in (4, 5, 8, 12, 14):
