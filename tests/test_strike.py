@@ -394,7 +394,8 @@ def render_closed_ring(radius_px: float, width_px: float, junction_deg: float,
 
 @pytest.mark.parametrize("junction_deg, pinch_deg", [(0, 120), (75, 250), (200, 330)])
 def test_a_closed_ring_closes_at_the_notch_between_head_and_tail(junction_deg, pinch_deg):
-    """The point is opposite the notch where head and tail meet, not opposite the ring's narrowest place."""
+    """With ``ring_closing="notch"`` the point is opposite the notch where head and tail meet, not opposite the
+    ring's narrowest place (the default)."""
     mask, centre = render_closed_ring(32, 18, junction_deg, pinch_deg)
     assert ndimage_holes(mask) == 1
 
@@ -403,13 +404,14 @@ def test_a_closed_ring_closes_at_the_notch_between_head_and_tail(junction_deg, p
 
     def off(a, b):
         return abs((a - b + 180) % 360 - 180)
-    sp = strike_point(mask)
+    sp = strike_point(mask, StrikeConfig(ring_closing="notch"))
     assert "curled" in sp.flags and inside(mask, sp.point_xy)
     assert off(angle(sp), junction_deg + 180) < 15
-    old = strike_point(mask, StrikeConfig(ring_closing="narrowest"))   # the rule before: opposite the pinch
+    old = strike_point(mask)                                           # the default: opposite the pinch
     assert off(angle(old), pinch_deg + 180) < 15
-    # no notch deep enough (a round ring pinched from inside): the narrowest place decides, as before
-    assert strike_point(mask, StrikeConfig(min_notch_over_width=0.5)).point_xy == pytest.approx(old.point_xy)
+    # no notch deep enough: the narrowest place decides
+    assert strike_point(mask, StrikeConfig(ring_closing="notch", min_notch_over_width=0.5)).point_xy == \
+        pytest.approx(old.point_xy)
 
 
 def test_ring_closing_options_are_checked():

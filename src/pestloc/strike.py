@@ -37,10 +37,11 @@ Flags (never silent failure):
 - ``curled``: the mask has a hole (the skeleton is a loop). The body path is
   then the tail, if the skeleton has one, followed by the loop traversed once
   from where the ring closes: the tail's junction, or for a bare ring the
-  notch in its outer outline where the rounded head and tail meet (the
-  deepest convexity defect, if at least ``min_notch_over_width`` body widths
-  deep; ``ring_closing="narrowest"``, or no such notch: the narrowest point
-  of the ring, the rule before session 28). The strike point
+  narrowest point of the ring (where head and tail touch); with
+  ``ring_closing="notch"`` (opt-in, session 28) the notch in its outer
+  outline where the rounded head and tail meet (the deepest convexity
+  defect, if at least ``min_notch_over_width`` body widths deep, else the
+  narrowest point). The strike point
   is the arc-length midpoint of that path, on the body, never in the ring's
   hole (every ``skeleton_midpoint`` result is checked to lie on the mask,
   else the nearest skeleton pixel on the mask is used).
@@ -107,11 +108,13 @@ class StrikeConfig:
     min_hole_over_width : float
         Holes whose equivalent diameter is below this fraction of the body
         width are filled before thinning (segmentation pin-holes, not a curl).
-    ring_closing : {"notch", "narrowest"}
+    ring_closing : {"narrowest", "notch"}
         Where a bare ring (a curled larva whose head touches its tail) is
-        taken to close: the deepest notch of its outer outline (at least
-        ``min_notch_over_width`` body widths deep, else the narrowest point),
-        or the narrowest point of the ring.
+        taken to close: the narrowest point of the ring, or the deepest
+        notch of its outer outline (at least ``min_notch_over_width`` body
+        widths deep, else the narrowest point). ``"notch"`` fixed most
+        closed rings of `nir` masks on one set but took a flat cut of a
+        Mask R-CNN mask for the notch on another (docs/strike_point.md).
     min_notch_over_width : float
         The shallowest notch, in body widths, that ``"notch"`` takes.
     """
@@ -124,7 +127,7 @@ class StrikeConfig:
     centre_across: bool = True
     min_length_over_width: float = 2.0
     min_hole_over_width: float = 0.5
-    ring_closing: Literal["notch", "narrowest"] = "notch"
+    ring_closing: Literal["narrowest", "notch"] = "narrowest"
     min_notch_over_width: float = 0.08
 
     def __post_init__(self) -> None:
