@@ -86,7 +86,7 @@ def synth(
     vertical: bool = typer.Option(False, "--vertical", help="Reference rig with the second camera below."),
     depth_range_mm: tuple[float, float] = typer.Option(None, "--depth-range-mm",
                                                        help="Leaf/larva depths NEAR FAR, mm."),
-    larvae: int = typer.Option(None, "--larvae", help="Force this many larvae per scene."),
+    larvae: int = typer.Option(None, "--larvae", help="This many larvae per scene (fewer where the leaves leave no room for one)."),
     markers: int = typer.Option(0, "--markers", help="Bright disc markers per scene (geometry checks)."),
     jpeg: int = typer.Option(None, "--jpeg", help="JPEG round-trip quality (0 = off)."),
     left_only: bool = typer.Option(False, "--left-only", help="Render only the left view (segmenter training data)."),
