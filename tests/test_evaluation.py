@@ -340,6 +340,11 @@ def test_validation_errors():
         evaluate([_scene()], [{"image_size": [H, W], "targets": []}])
     with pytest.raises(ValueError, match="iou_threshold"):
         EvaluationConfig(iou_threshold=0.0)
+    for key, bad, needle in (("xyz_mm", "abc", "xyz_mm"), ("xyz_mm", [1, 2], "xyz_mm"), ("fire", "yes", "fire")):
+        res = _perfect()                   # was scored as a fired, unlocated miss without a word
+        res["targets"][0][key] = bad
+        with pytest.raises(ValueError, match=needle):
+            evaluate([_scene()], [res])
 
 
 # --------------------------------------------------- pestloc evaluate

@@ -160,6 +160,11 @@ def validate_result(result: Any, *, name: str = "result") -> None:
     for i, t in enumerate(targets):
         if t.get("mask_rle") is None and not _is_num_list(t.get("bbox_px"), 4):
             raise ValueError(f"{name}: target {i} has neither `mask_rle` nor `bbox_px`")
+        xyz = t.get("xyz_mm")
+        if xyz is not None and not _is_num_list(xyz, 3):
+            raise ValueError(f"{name}: target {i} `xyz_mm` must be null or [x, y, z] numbers, got {xyz!r}")
+        if "fire" in t and not isinstance(t["fire"], bool):
+            raise ValueError(f"{name}: target {i} `fire` must be true or false, got {t['fire']!r}")
 
 
 # --------------------------------------------------------------- matching
