@@ -71,8 +71,7 @@ def calibrate(
         names = [f"{a.name}/{b.name}" for a, b in zip(lefts, rights)]
         with progress_bar("finding corners", len(L)) as advance:
             rep = calibrate_stereo(L, R, brd, names=names, progress=advance)
-        for s in rep.skipped:
-            console.print(f"[yellow]warning:[/] board not found in both images of {s}: pair skipped")
+        # (each skipped pair is logged once by `calibration`, naming the image(s) without a board)
         calib = rep.calibration
         _summary(console, calib, list(rep.used), list(rep.skipped), per_pair=rep.rms_per_pair_px)
     io.write_calibration(out, calib)
