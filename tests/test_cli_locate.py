@@ -209,6 +209,22 @@ def test_locate_with_opencv_stereo_calib_files(tmp_path, data):
             assert ta["xyz_mm"] == pytest.approx(tb["xyz_mm"], abs=2e-3)
 
 
+def test_a_pair_where_no_larva_matches_warns(tmp_path, data, capsys):
+    """The left image given twice (or a pair swapped): every larva unmatched inside the disparity range gives the
+    warning `no_match` and a hint on stderr; a good pair gives neither."""
+    _, dirs = data
+    d = next(d for d in dirs if len(json.loads((d / "gt.json").read_text())["larvae"]) >= 2)
+    for right, warned in ((d / "left.png", True), (d / "right.png", False)):
+        out = tmp_path / "r.json"
+        assert main(["locate", str(d / "left.png"), str(right), "--calib", str(d / "calib.json"), "--out", str(out),
+                     "--workers", "1"]) == 0
+        r = json.loads(out.read_text())
+        err = capsys.readouterr().err
+        assert ("no_match" in r["warnings"]) == warned and ("swapped" in err) == warned, (r["warnings"], err)
+        if warned:
+            assert len(r["targets"]) >= 2 and not any(t["fire"] for t in r["targets"])
+
+
 def test_one_pair_whose_names_hold_glob_characters(tmp_path, data):
     """Two files are one pair, whatever their names: "left[1].png" is not a pattern here."""
     _, dirs = data

@@ -335,6 +335,9 @@ class Locator:
         warnings = []
         if len(row_offsets) and float(np.median(np.abs(row_offsets))) > cfg.drift_threshold_px:
             warnings.append("calibration_drift")
+        if len(targets) >= 2 and all(t.xyz_mm is None and "low_match" in t.flags for t in targets):
+            warnings.append("no_match")   # not one body found in the right view inside the disparity range:
+                                          # left and right swapped, or a depth range that misses the scene?
         total = _ms(t_start)
         timings["total"] = total
         return Detections(rig.image_size_wh, targets, warnings, {k: round(v, 3) for k, v in timings.items()},

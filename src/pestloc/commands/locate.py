@@ -192,6 +192,10 @@ def locate(
             write_csv(csv_out, [result])
         if annotate:
             write_annotations(annotate, lp.stem, det, *imgs)
+        if "no_match" in result["warnings"]:
+            typer.echo(f"warning: none of the {len(result['targets'])} larvae was found in the right image inside "
+                       f"the disparity range of --depth-range-mm {depth_range_mm[0]:g} {depth_range_mm[1]:g}: are "
+                       "LEFT and RIGHT swapped, or is the range wrong?", err=True)
         n = len(result["targets"])
         typer.echo(f"{n} target(s), {sum(t['fire'] for t in result['targets'])} to fire, "
                    f"{result['timings_ms']['total']:.1f} ms -> {out}", err=True)
