@@ -27,6 +27,9 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache28"))
     ap.add_argument("--out", type=Path, default=Path("docs/img/ring_closing.png"))
     ap.add_argument("--tile", type=int, default=120, help="tile side, px of the image")
+    ap.add_argument("--p-curled", type=float, default=None,
+                    help="scenes with this share of curled larvae instead of the default preset's (cache folder "
+                         "test_curledNN)")
     args = ap.parse_args()
     from pestloc.evaluation import EvaluationConfig, SceneTruth, evaluate
     from pestloc.pipeline import Locator, LocatorConfig
@@ -40,8 +43,11 @@ def main() -> None:
     cal = default_calibration(rng=0)
     rig = StereoRig.from_calibration(roi_calibration(cal, roi))
     seg = get_segmenter(args.segmenter, scale=ScaleHint(cal.left.fx, (400.0, 600.0)))
-    scenes = [_load_or_make(args.cache, "test_default", PRESETS["default"], s, roi, right=True)
-              for s in range(*args.seeds)]
+    preset, tag = PRESETS["default"], "test_default"
+    if args.p_curled is not None:
+        from dataclasses import replace
+        preset, tag = replace(preset, p_curled=args.p_curled), f"test_curled{round(100 * args.p_curled):02d}"
+    scenes = [_load_or_make(args.cache, tag, preset, s, roi, right=True) for s in range(*args.seeds)]
     truths = [SceneTruth(f"s{i}", s["gt"], s["inst"]) for i, s in enumerate(scenes)]
     runs = {}
     for rule in ("narrowest", "notch"):
@@ -85,7 +91,10 @@ def main() -> None:
                         cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 255, 255), 1)
             tiles.append(crop)
     for rule, (hit, miss) in counts.items():
-        print(f"{args.segmenter}, ring_closing={rule}: curled larvae fired at {hit + miss}, hits {hit}, misses {miss}")
+        st = runs[rule][1]["strike"]
+        print(f"{args.segmenter}, ring_closing={rule}: curled larvae fired at {hit + miss}, hits {hit}, misses {miss}; "
+              f"every shot: {st['fired'] + st['fired_fp']} fired, {st['fired_hits']} hits, "
+              f"{st['fired'] - st['fired_hits']} misses, {st['fired_fp']} at no larva")
     if tiles:
         per = 6
         blank = np.zeros_like(tiles[0])

@@ -414,11 +414,28 @@ def test_a_closed_ring_closes_at_the_notch_between_head_and_tail(junction_deg, p
         pytest.approx(old.point_xy)
 
 
+def test_a_notch_that_is_not_the_deepest_by_far_is_not_taken():
+    """A second notch as deep as the first (a mask cut by its box has two corners alike): no notch is trusted,
+    and the ring closes at its narrowest place, as by default."""
+    mask, centre = render_closed_ring(32, 18, 0, 120)
+    a = math.radians(210)                        # a disc bitten out of the outer rim, about 2 px deep
+    yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]
+    bitten = mask & (np.hypot(xx - (centre[0] + 44 * math.cos(a)), yy - (centre[1] + 44 * math.sin(a))) > 5.0)
+    notch = StrikeConfig(ring_closing="notch")
+    assert strike_point(bitten, notch).point_xy == pytest.approx(strike_point(bitten).point_xy)
+    # the junction's notch alone is taken (it is at least twice as deep as any other)
+    assert strike_point(mask, notch).point_xy != pytest.approx(strike_point(mask).point_xy)
+    assert strike_point(bitten, StrikeConfig(ring_closing="notch", min_notch_prominence=1.0)).point_xy != \
+        pytest.approx(strike_point(bitten).point_xy)
+
+
 def test_ring_closing_options_are_checked():
     with pytest.raises(ValueError, match="ring_closing"):
         StrikeConfig(ring_closing="widest")
     with pytest.raises(ValueError, match="min_notch_over_width"):
         StrikeConfig(min_notch_over_width=-1.0)
+    with pytest.raises(ValueError, match="min_notch_prominence"):
+        StrikeConfig(min_notch_prominence=float("nan"))
 
 
 def test_pinhole_is_not_a_curl():

@@ -117,6 +117,9 @@ class StrikeConfig:
         Mask R-CNN mask for the notch on another (docs/strike_point.md).
     min_notch_over_width : float
         The shallowest notch, in body widths, that ``"notch"`` takes.
+    min_notch_prominence : float
+        ... and how many times deeper than the outline's next-deepest notch it
+        must be (a mask cut flat by its box has two corners of like depth).
     """
 
     rule: Literal["skeleton_midpoint", "min_enclosing_circle", "centroid"] = "skeleton_midpoint"
@@ -129,6 +132,7 @@ class StrikeConfig:
     min_hole_over_width: float = 0.5
     ring_closing: Literal["narrowest", "notch"] = "narrowest"
     min_notch_over_width: float = 0.08
+    min_notch_prominence: float = 2.0
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
@@ -139,7 +143,8 @@ class StrikeConfig:
             raise ValueError(f"arclength must be one of {sorted(_ARCLENGTHS)}, got {self.arclength!r}")
         if self.ring_closing not in _RING_CLOSINGS:
             raise ValueError(f"ring_closing must be one of {sorted(_RING_CLOSINGS)}, got {self.ring_closing!r}")
-        for name in ("smoothing_sigma_px", "min_length_over_width", "min_hole_over_width", "min_notch_over_width"):
+        for name in ("smoothing_sigma_px", "min_length_over_width", "min_hole_over_width", "min_notch_over_width",
+                     "min_notch_prominence"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"`{name}` must be finite and >= 0, got {value!r}")
@@ -649,7 +654,7 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
         flags.append("curled")
 
     skel_p = thin(pm, config.thinning)
-    notch = (_outline_notch(pm, config.min_notch_over_width * width0)
+    notch = (_outline_notch(pm, config.min_notch_over_width * width0, config.min_notch_prominence)
              if curled and config.ring_closing == "notch" else None)
     pix, closed = _body_path(skel_p, edt, curled, notch)  # padded frame
     codes = _chain_code(np.diff(pix, axis=0))
@@ -925,10 +930,11 @@ def _on_mask(mask: NDArray[np.bool_], point_xy) -> bool:
     return all(0 <= y < H and 0 <= x < W and mask[y, x] for x in xs for y in ys)
 
 
-def _outline_notch(mask: NDArray[np.bool_], min_depth_px: float) -> NDArray[np.float64] | None:
+def _outline_notch(mask: NDArray[np.bool_], min_depth_px: float,
+                   min_prominence: float = 1.0) -> NDArray[np.float64] | None:
     """``(x, y)`` of the deepest notch in the outer outline of `mask` (its deepest convexity defect), or
-    None if none is `min_depth_px` deep. On a ring whose head touches its tail, the two rounded ends
-    leave such a notch where they meet."""
+    None if none is `min_depth_px` deep and `min_prominence` times as deep as the next one. On a ring
+    whose head touches its tail, the two rounded ends leave such a notch where they meet."""
     cnts, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not cnts:
         return None
@@ -943,10 +949,10 @@ def _outline_notch(mask: NDArray[np.bool_], min_depth_px: float) -> NDArray[np.f
     if defects is None or not len(defects):
         return None
     defects = defects.reshape(-1, 4)       # (start, end, farthest point, depth * 256)
-    k = int(np.argmax(defects[:, 3]))
-    if defects[k, 3] / 256.0 < max(min_depth_px, 1.0):
+    depth = np.sort(defects[:, 3])[::-1] / 256.0
+    if depth[0] < max(min_depth_px, 1.0) or (len(depth) > 1 and depth[0] < min_prominence * depth[1]):
         return None
-    return c[defects[k, 2], 0].astype(float)
+    return c[defects[int(np.argmax(defects[:, 3])), 2], 0].astype(float)
 
 
 def _has_tail(order: list[int], g) -> bool:
