@@ -394,8 +394,8 @@ def render_closed_ring(radius_px: float, width_px: float, junction_deg: float,
 
 @pytest.mark.parametrize("junction_deg, pinch_deg", [(0, 120), (75, 250), (200, 330)])
 def test_a_closed_ring_closes_at_the_notch_between_head_and_tail(junction_deg, pinch_deg):
-    """With ``ring_closing="notch"`` the point is opposite the notch where head and tail meet, not opposite the
-    ring's narrowest place (the default)."""
+    """The point is opposite the notch where head and tail meet (the default, ``ring_closing="notch"``), not
+    opposite the ring's narrowest place (``"narrowest"``, the rule before)."""
     mask, centre = render_closed_ring(32, 18, junction_deg, pinch_deg)
     assert ndimage_holes(mask) == 1
 
@@ -404,10 +404,10 @@ def test_a_closed_ring_closes_at_the_notch_between_head_and_tail(junction_deg, p
 
     def off(a, b):
         return abs((a - b + 180) % 360 - 180)
-    sp = strike_point(mask, StrikeConfig(ring_closing="notch"))
+    sp = strike_point(mask)
     assert "curled" in sp.flags and inside(mask, sp.point_xy)
     assert off(angle(sp), junction_deg + 180) < 15
-    old = strike_point(mask)                                           # the default: opposite the pinch
+    old = strike_point(mask, StrikeConfig(ring_closing="narrowest"))   # opposite the pinch
     assert off(angle(old), pinch_deg + 180) < 15
     # no notch deep enough: the narrowest place decides
     assert strike_point(mask, StrikeConfig(ring_closing="notch", min_notch_over_width=0.5)).point_xy == \
@@ -416,17 +416,17 @@ def test_a_closed_ring_closes_at_the_notch_between_head_and_tail(junction_deg, p
 
 def test_a_notch_that_is_not_the_deepest_by_far_is_not_taken():
     """A second notch as deep as the first (a mask cut by its box has two corners alike): no notch is trusted,
-    and the ring closes at its narrowest place, as by default."""
+    and the ring closes at its narrowest place."""
     mask, centre = render_closed_ring(32, 18, 0, 120)
     a = math.radians(210)                        # a disc bitten out of the outer rim, about 2 px deep
     yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]
     bitten = mask & (np.hypot(xx - (centre[0] + 44 * math.cos(a)), yy - (centre[1] + 44 * math.sin(a))) > 5.0)
-    notch = StrikeConfig(ring_closing="notch")
-    assert strike_point(bitten, notch).point_xy == pytest.approx(strike_point(bitten).point_xy)
+    narrowest = StrikeConfig(ring_closing="narrowest")
+    assert strike_point(bitten).point_xy == pytest.approx(strike_point(bitten, narrowest).point_xy)
     # the junction's notch alone is taken (it is at least twice as deep as any other)
-    assert strike_point(mask, notch).point_xy != pytest.approx(strike_point(mask).point_xy)
-    assert strike_point(bitten, StrikeConfig(ring_closing="notch", min_notch_prominence=1.0)).point_xy != \
-        pytest.approx(strike_point(bitten).point_xy)
+    assert strike_point(mask).point_xy != pytest.approx(strike_point(mask, narrowest).point_xy)
+    assert strike_point(bitten, StrikeConfig(min_notch_prominence=1.0)).point_xy != \
+        pytest.approx(strike_point(bitten, narrowest).point_xy)
 
 
 def test_ring_closing_options_are_checked():

@@ -37,11 +37,11 @@ Flags (never silent failure):
 - ``curled``: the mask has a hole (the skeleton is a loop). The body path is
   then the tail, if the skeleton has one, followed by the loop traversed once
   from where the ring closes: the tail's junction, or for a bare ring the
-  narrowest point of the ring (where head and tail touch); with
-  ``ring_closing="notch"`` (opt-in, session 28) the notch in its outer
-  outline where the rounded head and tail meet (the deepest convexity
-  defect, if at least ``min_notch_over_width`` body widths deep, else the
-  narrowest point). The strike point
+  notch in its outer outline where the rounded head and tail meet (the
+  deepest convexity defect, if at least ``min_notch_over_width`` body
+  widths deep and ``min_notch_prominence`` times as deep as the next; the
+  default since session 28), else, or with ``ring_closing="narrowest"``,
+  the narrowest point of the ring. The strike point
   is the arc-length midpoint of that path, on the body, never in the ring's
   hole (every ``skeleton_midpoint`` result is checked to lie on the mask,
   else the nearest skeleton pixel on the mask is used).
@@ -108,13 +108,13 @@ class StrikeConfig:
     min_hole_over_width : float
         Holes whose equivalent diameter is below this fraction of the body
         width are filled before thinning (segmentation pin-holes, not a curl).
-    ring_closing : {"narrowest", "notch"}
+    ring_closing : {"notch", "narrowest"}
         Where a bare ring (a curled larva whose head touches its tail) is
-        taken to close: the narrowest point of the ring, or the deepest
-        notch of its outer outline (at least ``min_notch_over_width`` body
-        widths deep, else the narrowest point). ``"notch"`` fixed most
-        closed rings of `nir` masks on one set but took a flat cut of a
-        Mask R-CNN mask for the notch on another (docs/strike_point.md).
+        taken to close: the deepest notch of its outer outline (at least
+        ``min_notch_over_width`` body widths deep and
+        ``min_notch_prominence`` times as deep as the next, else the
+        narrowest point), or the narrowest point of the ring (the rule
+        before session 28; docs/strike_point.md).
     min_notch_over_width : float
         The shallowest notch, in body widths, that ``"notch"`` takes.
     min_notch_prominence : float
@@ -130,7 +130,7 @@ class StrikeConfig:
     centre_across: bool = True
     min_length_over_width: float = 2.0
     min_hole_over_width: float = 0.5
-    ring_closing: Literal["narrowest", "notch"] = "narrowest"
+    ring_closing: Literal["notch", "narrowest"] = "notch"
     min_notch_over_width: float = 0.08
     min_notch_prominence: float = 2.0
 
