@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs=2, default=(10000, 10110))
     ap.add_argument("--segmenter", default="nir", choices=("nir", "maskrcnn"))
     ap.add_argument("--cache", type=Path, default=Path("/tmp/segcache28"))
-    ap.add_argument("--out", type=Path, default=Path("docs/img/ring_closing.png"))
+    ap.add_argument("--out", type=Path, default=Path("docs/img/ring_closing_nir.png"))
     ap.add_argument("--tile", type=int, default=120, help="tile side, px of the image")
     ap.add_argument("--p-curled", type=float, default=None,
                     help="scenes with this share of curled larvae instead of the default preset's (cache folder "

@@ -82,7 +82,7 @@ def test_batch_keeps_going_past_a_bad_pair(tmp_path, data, capsys):
 @pytest.mark.parametrize("case", ["missing", "sizes", "calib_size", "bad_calib", "depth", "segmenter", "extr",
                                   "length", "nan_calib", "inf_depth", "nan_extr", "rough_extr", "out_is_dir",
                                   "csv_is_dir", "hsv_on_grey", "workers_env", "z_tolerance", "near_depth", "frac_size", "k_row",
-                                  "side_list"])
+                                  "side_list", "inf_T"])
 def test_bad_input_one_line(tmp_path, data, capsys, monkeypatch, case):
     _, dirs = data
     d = dirs[0]
@@ -134,6 +134,12 @@ def test_bad_input_one_line(tmp_path, data, capsys, monkeypatch, case):
             c["left"], needles = [1, 2], ("'left' must be an object",)
         calib = tmp_path / "c.json"
         calib.write_text(json.dumps(c))
+    elif case == "inf_T":                        # a traceback before
+        c = json.loads(calib.read_text())
+        c["T"][0] = float("inf")
+        calib = tmp_path / "c.json"
+        calib.write_text(json.dumps(c))
+        needles = ("finite",)
     elif case == "inf_depth":                    # accepted before, and silently found nothing
         extra, needles = ["--depth-range-mm", "400", "inf"], ("depth_range_mm",)
     elif case == "z_tolerance":
@@ -179,7 +185,7 @@ def test_batch_of_scene_folders_names_results_by_folder(tmp_path, data):
                                                            for d in dirs for side in ("left", "right"))
 
 
-def test_locate_with_opencv_stereo_calib_files(tmp_path, data):
+def test_locate_with_opencv_stereo_calib_files(tmp_path, data, capsys):
     """The two files OpenCV's stereo_calib sample writes (no image size in them): the size comes from the images,
     and the targets are those of the same calibration in JSON."""
     import cv2
@@ -194,7 +200,8 @@ def test_locate_with_opencv_stereo_calib_files(tmp_path, data):
     fs.write("R", np.asarray(cal.R, float))
     fs.write("T", np.asarray(cal.T, float).reshape(3, 1))
     fs.release()
-    with pytest.raises(Exception, match="image_size"):
+    from pestloc.errors import CalibrationError
+    with pytest.raises(CalibrationError, match="image_size"):
         io.read_calibration(tmp_path / "intrinsics.yml")
     outs = {}
     for name, c in (("json", d / "calib.json"), ("yml", tmp_path / "intrinsics.yml")):
@@ -202,6 +209,19 @@ def test_locate_with_opencv_stereo_calib_files(tmp_path, data):
         assert main(["locate", str(d / "left.png"), str(d / "right.png"), "--calib", str(c),
                      "--out", str(outs[name]), "--workers", "1"]) == 0
     a, b = (json.loads(outs[k].read_text())["targets"] for k in ("json", "yml"))
+    # images of another size than the calibration's: refused (its principal point falls outside them)
+    half = tmp_path / "half"
+    half.mkdir()
+    for side in ("left", "right"):
+        img = io.read_image(d / f"{side}.png")
+        io.write_image(half / f"{side}.png", img[: img.shape[0] // 2, : img.shape[1] // 2])
+    assert main(["locate", str(half / "left.png"), str(half / "right.png"), "--calib", str(tmp_path / "intrinsics.yml"),
+                 "--out", str(tmp_path / "h.json")]) == 2
+    # a missing image is named as such, not as a missing image size
+    capsys.readouterr()
+    assert main(["locate", str(tmp_path / "nope.png"), str(d / "right.png"), "--calib",
+                 str(tmp_path / "intrinsics.yml"), "--out", str(tmp_path / "n.json")]) == 2
+    _one_line_error(capsys, "not found")
     assert a and len(a) == len(b) and any(t["xyz_mm"] for t in a)
     for ta, tb in zip(a, b):
         assert (ta["xyz_mm"] is None) == (tb["xyz_mm"] is None) and ta["fire"] == tb["fire"]

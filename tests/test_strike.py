@@ -381,7 +381,7 @@ def render_closed_ring(radius_px: float, width_px: float, junction_deg: float,
     yy, xx = np.mgrid[0:h, 0:w]
     cx, cy = w / 2 + 0.3, h / 2 + 0.2
     mask = np.zeros((h, w), bool)
-    gap = math.degrees(1.2 * width_px / 2 / radius_px)          # the caps' centres 1.2 half-widths apart
+    gap = math.degrees(1.5 * width_px / 2 / radius_px)          # the caps' centres 1.5 half-widths apart
     for a in np.arange(junction_deg + gap / 2, junction_deg + 360 - gap / 2 + 1e-9, 1.0):
         px, py = cx + radius_px * math.cos(math.radians(a)), cy + radius_px * math.sin(math.radians(a))
         mask |= np.hypot(xx - px, yy - py) <= width_px / 2
@@ -418,15 +418,17 @@ def test_a_notch_that_is_not_the_deepest_by_far_is_not_taken():
     """A second notch as deep as the first (a mask cut by its box has two corners alike): no notch is trusted,
     and the ring closes at its narrowest place."""
     mask, centre = render_closed_ring(32, 18, 0, 120)
-    a = math.radians(210)                        # a disc bitten out of the outer rim, about 2 px deep
+    a = math.radians(210)                        # a disc bitten out of the outer rim, 3.5 px deep (the junction: 3)
     yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]
-    bitten = mask & (np.hypot(xx - (centre[0] + 44 * math.cos(a)), yy - (centre[1] + 44 * math.sin(a))) > 5.0)
+    bitten = mask & (np.hypot(xx - (centre[0] + 45 * math.cos(a)), yy - (centre[1] + 45 * math.sin(a))) > 7.5)
     narrowest = StrikeConfig(ring_closing="narrowest")
     assert strike_point(bitten).point_xy == pytest.approx(strike_point(bitten, narrowest).point_xy)
     # the junction's notch alone is taken (it is at least twice as deep as any other)
     assert strike_point(mask).point_xy != pytest.approx(strike_point(mask, narrowest).point_xy)
-    assert strike_point(bitten, StrikeConfig(min_notch_prominence=1.0)).point_xy != \
-        pytest.approx(strike_point(bitten, narrowest).point_xy)
+    # without the prominence test the bite is taken for the junction: the point lands opposite it
+    sp = strike_point(bitten, StrikeConfig(min_notch_prominence=1.0))
+    ang = math.degrees(math.atan2(sp.point_xy[1] - centre[1], sp.point_xy[0] - centre[0]))
+    assert abs((ang - 30 + 180) % 360 - 180) < 15
 
 
 def test_ring_closing_options_are_checked():

@@ -163,7 +163,7 @@ def validate_result(result: Any, *, name: str = "result") -> None:
         xyz = t.get("xyz_mm")
         if xyz is not None and not _is_num_list(xyz, 3):
             raise ValueError(f"{name}: target {i} `xyz_mm` must be null or [x, y, z] numbers, got {xyz!r}")
-        if "fire" in t and not isinstance(t["fire"], bool):
+        if "fire" in t and not isinstance(t["fire"], (bool, np.bool_)):
             raise ValueError(f"{name}: target {i} `fire` must be true or false, got {t['fire']!r}")
 
 

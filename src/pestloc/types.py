@@ -88,6 +88,8 @@ class StereoCalibration:
         T = np.asarray(self.T, dtype=float).ravel()
         if R.shape != (3, 3):
             raise ValueError(f"`R` must have shape (3, 3), got {R.shape}")
+        if not (np.isfinite(R).all() and np.isfinite(T).all()):
+            raise ValueError("`R` and `T` must be finite (no NaN or infinity)")
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise ValueError("`R` must be a rotation matrix (orthonormal, det +1)")
         if T.shape != (3,):

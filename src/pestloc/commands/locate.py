@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import typer
 
 from .. import io
-from ..errors import InputError, PestLocError
+from ..errors import CalibrationError, InputError, PestLocError
 from ..progress import progress_bar
 
 log = logging.getLogger(__name__)
@@ -43,7 +44,21 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         raise InputError("--edge-refiner must be 'shipped', 'none' or a file")
     if edge_refiner is not None and segmenter not in ("maskrcnn", "nir", "nir-learned", "nir-thresholds"):
         raise InputError(f"--edge-refiner is for --segmenter maskrcnn or nir, not {segmenter}")
-    rig = StereoRig.from_calibration(io.read_calibration(calib, image_size=_opencv_size(calib, size_from)))
+    try:
+        cal = io.read_calibration(calib)
+        size = None
+    except CalibrationError as e:         # an OpenCV file without a size (stereo_calib's): the images'
+        size = _opencv_size(calib, size_from) if "no image_size" in str(e) else None
+        if size is None:
+            raise
+        cal = io.read_calibration(calib, image_size=size)
+    if size is not None:                  # a calibration of other images shows in its principal points
+        for side, cam in (("left", cal.left), ("right", cal.right)):
+            if not (0 < cam.cx < size[0] and 0 < cam.cy < size[1]):
+                raise InputError(f"{calib} has no image size, and its {side} principal point ({cam.cx:.0f}, "
+                                 f"{cam.cy:.0f}) lies outside the {size[0]}x{size[1]} images: is it for these "
+                                 "images? (add `image_size: [W, H]` to the file)")
+    rig = StereoRig.from_calibration(cal)
     try:
         cfg = LocatorConfig(depth_range_mm=tuple(depth_range_mm),
                             workspace_mm=tuple(workspace_mm) if workspace_mm else None,
@@ -56,7 +71,7 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
         raise InputError(str(e)) from None
     d_lo, d_hi = rig.disparity_range_px(cfg.depth_range_mm)
     extent = max(rig.image_size_wh)               # along the baseline, a horizontal or a vertical rig
-    if d_lo >= extent or d_hi < 1:
+    if not (math.isfinite(d_lo) and math.isfinite(d_hi)) or d_lo >= extent or d_hi < 1:
         raise InputError(f"--depth-range-mm {cfg.depth_range_mm[0]:g} {cfg.depth_range_mm[1]:g} gives disparities of "
                          f"{d_lo:.0f}-{d_hi:.0f} px on {rig.image_size_wh[0]}x{rig.image_size_wh[1]} images: no larva "
                          "there is seen by both cameras (is the range in mm?)")
@@ -85,12 +100,9 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
 def _opencv_size(calib: Path, image: Path | None) -> tuple[int, int] | None:
     """``(width, height)`` of `image` for an OpenCV calibration file, which may lack the size (OpenCV's
     stereo_calib sample writes none); None for our JSON, which has it."""
-    if image is None or Path(calib).suffix.lower() == ".json" or not Path(image).is_file():
+    if image is None or Path(calib).suffix.lower() == ".json":
         return None
-    try:
-        h, w = io.read_image(image).shape[:2]
-    except PestLocError:
-        return None                        # the pair's own read says what is wrong with it
+    h, w = io.read_image(image).shape[:2]  # (a missing or broken image: its own error)
     return w, h
 
 
@@ -172,7 +184,8 @@ def locate(
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     lp, rp = Path(left), Path(right)
-    first = lp if lp.is_file() else next(iter(io.list_images(left)), None)
+    pattern = any(c in left for c in "*?[") or lp.is_dir()
+    first = lp if lp.is_file() or not pattern else next(iter(io.list_images(left)), None)
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                                    centroid_search, continuation_check, nir_acceptance, edge_refiner,
                                    max_body_length_mm, max_narrow_section, size_from=first)
@@ -233,6 +246,11 @@ def locate(
             pairs.append(entry)
             advance()
     io.write_json(out / "summary.json", {"format": "pestloc.batch/1", "pairs": pairs})
+    unmatched = sum("no_match" in r["warnings"] for r in results)
+    if unmatched:
+        typer.echo(f"warning: in {unmatched} pair(s) none of the larvae was found in the right image inside the "
+                   "disparity range (warning no_match): are LEFT and RIGHT swapped, or is --depth-range-mm wrong?",
+                   err=True)
     if csv_out:
         write_csv(csv_out, results)
     typer.echo(f"{len(pairs) - failed} pair(s) located, {failed} failed -> {out}", err=True)
