@@ -191,6 +191,39 @@ def test_targets_matched_in_two_processes_are_those_of_one(vertical, fresh_helpe
     assert sum(t[k] for k in ("rectify", "segment", "strike", "match", "triangulate")) <= t["total"] * 1.001
 
 
+def test_guessed_rings_are_held_in_the_child_too():
+    """The child rebuilds the locator without its segmenter: whether it holds rings closed at a guess (nir's
+    default) travels with the jobs, so the child's targets are this process's on curled larvae."""
+    import pickle
+    from dataclasses import replace as _replace
+    import pestloc.pipeline as pipeline
+    sc = make_scene(_replace(PRESETS["default"], p_curled=1.0), calib=CAL, roi=(768, 512, 1536, 1024), rng=303,
+                    n_larvae=3)
+    rig = StereoRig.from_calibration(sc.calib, warn=False)
+    loc = Locator(rig, segmenter=NirSegmenter(scale=SCALE, workers=1), workers=1)
+    assert loc.hold_guessed_rings
+    jobs = []
+    real = match_jobs.match_targets
+    pipeline.match_targets = lambda locator, js, *a: jobs.extend(pickle.loads(pickle.dumps(j)) for j in js) \
+        or real(locator, js, *a)
+    try:
+        det = loc.locate(sc.left, sc.right)
+    finally:
+        pipeline.match_targets = real
+    here = {t.id: t for t in det.targets}
+    assert any("ring_guessed" in t.flags and not t.fire for t in here.values())
+    key, blob = match_jobs._owner(loc)
+    match_jobs._LOCATORS.pop(key, None)          # rebuilt as the child rebuilds it
+    served = match_jobs.serve({}, key, blob, jobs)
+    assert len(served) == len(jobs) and all(r is not None for r in served)
+    guessed = 0
+    for (tgt, _, _), job in zip(served, jobs):
+        ref = next(t for t in here.values() if t.instance.offset_xy == tgt.instance.offset_xy)
+        assert tgt.fire == ref.fire and np.allclose(tgt.sigma_mm, ref.sigma_mm)
+        guessed += "ring_guessed" in tgt.flags
+    assert guessed >= 1
+
+
 def test_a_target_the_child_cannot_finish_is_finished_here(fresh_helper):
     sc = make_scene(PRESETS["default"], calib=CAL, roi=ROI, rng=3, n_larvae=6)
     rig = StereoRig.from_calibration(sc.calib, warn=False)

@@ -148,6 +148,38 @@ def test_fire_rule():
     assert fire_decision(_target(sigma_mm=np.array([0.05, 0.05, 1.01])), LocatorConfig(z_tolerance_mm=2.1))
 
 
+def test_no_shot_at_a_ring_closed_at_a_guess():
+    """A curled larva whose ring shows no notch between head and tail (`ring_guessed`): its point may lie anywhere
+    round the ring, so its lateral sigma is the ring's radius and it is not fired at; a ring closed at its notch
+    is. Through the locator (nir, where it is the default), with true masks; `hold_guessed_rings=False` fires."""
+    from dataclasses import replace as _replace
+    from pestloc.segmentation.truth import instances_from_labels
+    calib = default_calibration(rng=0)
+    seen = {"guessed": 0, "notched": 0}
+    for seed in (303, 305):                       # each holds one ring of each kind
+        s = make_scene(_replace(PRESETS["default"], p_curled=1.0), calib=calib, roi=(768, 512, 1536, 1024), rng=seed,
+                       n_larvae=3)
+        rig = StereoRig.from_calibration(s.calib)
+        inst = instances_from_labels(s.left_instances)
+        det = Locator(rig, segmenter="nir", workers=1).locate(s.left, s.right, instances=inst)
+        for t in det.targets:
+            if "ring_guessed" in t.flags:
+                seen["guessed"] += 1
+                assert "curled" in t.flags and t.xyz_mm is not None and not t.fire
+                assert 2 * np.hypot(*t.sigma_mm[:2]) > 1.4
+            elif "curled" in t.flags:
+                seen["notched"] += 1
+                assert t.fire and 2 * np.hypot(*t.sigma_mm[:2]) <= 1.4
+        off = Locator(rig, segmenter="nir", workers=1, config=LocatorConfig(hold_guessed_rings=False))
+        for t in off.locate(s.left, s.right, instances=inst).targets:
+            if "ring_guessed" in t.flags:
+                assert 2 * np.hypot(*t.sigma_mm[:2]) <= 1.4
+    assert seen == {"guessed": 2, "notched": 2}
+    assert Locator(rig, segmenter="nir", workers=1).hold_guessed_rings           # the default: nir's masks only
+    assert not Locator(rig, segmenter="otsu", workers=1).hold_guessed_rings
+    assert Locator(rig, segmenter="otsu", workers=1, config=LocatorConfig(hold_guessed_rings=True)).hold_guessed_rings
+
+
 def test_workspace_and_depth_flags(scenes):
     s = scenes[0]
     rig = StereoRig.from_calibration(s.calib)

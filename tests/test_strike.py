@@ -431,6 +431,19 @@ def test_a_notch_that_is_not_the_deepest_by_far_is_not_taken():
     assert abs((ang - 30 + 180) % 360 - 180) < 15
 
 
+def test_a_ring_closed_at_a_guess_says_so():
+    """A bare ring with no notch closes at its narrowest place: flagged `ring_guessed`, with an along-path sigma of
+    the ring's radius; a ring closed at its notch, or a ring with a tail, is not."""
+    bare, _ = render_ring(radius_px=20, width_px=8)
+    sp = strike_point(bare)
+    assert "ring_guessed" in sp.flags and sp.along_sigma_px == pytest.approx(20, rel=0.15)
+    notched, _ = render_closed_ring(32, 18, 75, 250)
+    tailed, _ = render_ring(radius_px=20, width_px=8, tail_px=30)
+    for mask in (notched, tailed):
+        sp = strike_point(mask)
+        assert "curled" in sp.flags and "ring_guessed" not in sp.flags and sp.along_sigma_px == 0.0
+
+
 def test_ring_closing_options_are_checked():
     with pytest.raises(ValueError, match="ring_closing"):
         StrikeConfig(ring_closing="widest")

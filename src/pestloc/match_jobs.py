@@ -78,10 +78,12 @@ def _plain(locator) -> bool:
 
 def _parts(locator) -> tuple:
     """What `_match_finish` reads of a locator: its rig, configuration, robot transform, workspace, disparity
-    range and its matcher's settings (attributes a caller may have set after construction included)."""
+    range, its matcher's settings and whether it holds guessed rings (which depends on its segmenter; attributes
+    a caller may have set after construction included)."""
     m = locator.matcher
     return (locator.rig, locator.config, locator.robot_from_camera, locator.workspace_mm,
-            locator.disparity_range_px, m.disparity_range_px, m.match_config, m.mask_margin_px)
+            locator.disparity_range_px, m.disparity_range_px, m.match_config, m.mask_margin_px,
+            locator.hold_guessed_rings)
 
 
 def _owner(locator) -> tuple[str, bytes]:
@@ -136,9 +138,9 @@ def _child_locator(key: str, blob: bytes | None):
     if blob is not None and key not in _LOCATORS:
         from .pipeline import Locator
         from .roi_matching import RoiMatcher
-        rig, config, robot_from_camera, workspace, d_range, m_range, m_config, m_margin = pickle.loads(blob)
+        rig, config, robot_from_camera, workspace, d_range, m_range, m_config, m_margin, hold = pickle.loads(blob)
         loc = Locator(rig, segmenter="truth", config=config, robot_from_camera=robot_from_camera, workers=1)
-        loc.workspace_mm, loc.disparity_range_px = workspace, d_range
+        loc.workspace_mm, loc.disparity_range_px, loc.hold_guessed_rings = workspace, d_range, hold
         if (m_range, m_config, m_margin) != (loc.matcher.disparity_range_px, loc.matcher.match_config,
                                             loc.matcher.mask_margin_px):
             loc.matcher = RoiMatcher(rig, m_range, match_config=m_config, mask_margin_px=m_margin)

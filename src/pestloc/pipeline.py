@@ -98,6 +98,9 @@ class LocatorConfig:
     profile_blend: bool = True              # blend silhouette matches into the profile by sin^2 (aperture)
     depth_correction: str = "radius"        # "radius" | "none"
     hole_check: bool = True
+    hold_guessed_rings: bool | None = None  # a ring closed at a guess (flag `ring_guessed`) gets a lateral sigma
+                                            # of its radius, so no shot: None for nir's masks only (measured:
+                                            # docs/strike_point.md), True / False for every segmenter
     continuation_check: bool = False        # flag `occluded` where the body goes on past its mask's end
     max_body_length_mm: float | None = 40.0  # a longer body is flagged `too_long` and `occluded` (two larvae
                                             # under one mask); P. rapae's last instar is about 30 mm long,
@@ -212,6 +215,11 @@ class Locator:
                 kwargs["scale"] = ScaleHint(rig.calibration.left.fx, config.depth_range_mm)
             segmenter = get_segmenter(segmenter, **kwargs)
         self.segmenter = segmenter
+        if config.hold_guessed_rings is None:       # measured per segmenter: on nir's masks such shots mostly
+            from .segmentation.nir import NirSegmenter   # missed, on maskrcnn's they hit about as often as not
+            self.hold_guessed_rings = isinstance(segmenter, NirSegmenter)   # (docs/strike_point.md)
+        else:
+            self.hold_guessed_rings = bool(config.hold_guessed_rings)
         self.disparity_range_px = rig.disparity_range_px(config.depth_range_mm)
         self.workspace_mm = config.workspace_mm or self._default_workspace()
         if robot_from_camera is not None:
@@ -605,7 +613,8 @@ class Locator:
         tgt.left_rect_px = p_rect[0]
         Xr = X @ rig.R1.T
         tgt.disparity_px = float(rig.f_rect * rig.baseline_mm / Xr[2])
-        tgt.sigma_mm = self._sigma(X, sig_d, tgt.body_width_px)
+        tgt.sigma_mm = self._sigma(X, sig_d, tgt.body_width_px,
+                                   getattr(sp, "along_sigma_px", 0.0) if self.hold_guessed_rings else 0.0)
         if self.robot_from_camera is not None:
             tgt.xyz_robot_mm = self.robot_from_camera[:3, :3] @ X + self.robot_from_camera[:3, 3]
         if cfg.hole_check:
@@ -910,18 +919,20 @@ class Locator:
         if z_cand - z_leaf > self.config.hole_depth_mm:
             tgt.flags.append("hole")
 
-    def _sigma(self, X, sigma_d_px, width_px) -> NDArray:
+    def _sigma(self, X, sigma_d_px, width_px, along_px: float = 0.0) -> NDArray:
         """1-sigma per axis (mm): disparity noise, the 2D point's sigma, and the depth model.
 
         The depth model (surface = matched core + one radius) adds
         ``depth_model_sigma`` radii in Z, measured on generated scenes.
+        `along_px` is the strike point's own 1-sigma along its path
+        (`StrikePoint2D.along_sigma_px`: a ring closed at a guess).
         """
         rig = self.rig
         fb = rig.f_rect * rig.baseline_mm
         Z = X[2]
         r_mm = (width_px or 0.0) * Z / (2.0 * rig.calibration.left.fx)
         sz = float(np.hypot(Z * Z / fb * max(sigma_d_px, 0.02), self.config.depth_model_sigma * r_mm))
-        s2 = max(self.config.sigma_2d_px, 0.02 * (width_px or 0))
+        s2 = float(np.hypot(max(self.config.sigma_2d_px, 0.02 * (width_px or 0)), along_px or 0.0))
         sx = np.hypot(Z / rig.fx_rect * s2, abs(X[0]) / Z * sz)
         sy = np.hypot(Z / rig.fy_rect * s2, abs(X[1]) / Z * sz)
         return np.array([sx, sy, sz])

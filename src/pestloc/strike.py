@@ -168,7 +168,7 @@ class StrikePoint2D:
     arclength_px : (N,) ndarray of float
         Cumulative arc length along ``path_xy``, from 0 to ``body_length_px``.
     flags : tuple of str
-        Any of ``curled``, ``truncated``, ``too_small``, ``fragmented``.
+        Any of ``curled``, ``ring_guessed``, ``truncated``, ``too_small``, ``fragmented``.
     skeleton : (H, W) ndarray of bool
         The thinned mask.
     chain_code : (M,) ndarray of int8
@@ -178,6 +178,10 @@ class StrikePoint2D:
         Chain length of that pixel path (diagonal steps sqrt(2)).
     rule : str
         The rule that produced ``point_xy`` (``"centroid"`` when ``too_small``).
+    along_sigma_px : float
+        1-sigma of the point along the path from how the path was found: 0,
+        except for a bare ring closed at a guess (flag ``ring_guessed``): the
+        ring's radius, since the point may lie anywhere round it.
     """
 
     point_xy: NDArray[np.float64]
@@ -190,6 +194,7 @@ class StrikePoint2D:
     chain_code: NDArray[np.int8]
     skeleton_length_px: float
     rule: str
+    along_sigma_px: float = 0.0
 
 
 # ----------------------------------------------------------------------------- chain code
@@ -704,10 +709,15 @@ def strike_point(mask_crop: NDArray[np.bool_], config: StrikeConfig = StrikeConf
         cand = pix[on] if on.any() else pix
         point = cand[int(np.argmin(np.hypot(*(cand - point).T)))].copy()
     skel = skel_p[_PAD:-_PAD, _PAD:-_PAD]
+    along = 0.0
+    if closed and notch is None:            # a bare ring closed at its narrowest place: a guess
+        flags.append("ring_guessed")
+        if rule == "skeleton_midpoint":
+            along = total / (2 * math.pi)   # the point may lie anywhere round the ring
     return StrikePoint2D(point_xy=np.asarray(point, float) - _PAD, body_width_px=float(width),
                          body_length_px=total, path_xy=path - _PAD, arclength_px=cum,
                          flags=tuple(flags), skeleton=skel, chain_code=codes,
-                         skeleton_length_px=skel_len, rule=rule)
+                         skeleton_length_px=skel_len, rule=rule, along_sigma_px=float(along))
 
 
 def body_path(mask_crop: NDArray[np.bool_], *, smoothing_sigma_px: float = 2.0,
