@@ -245,7 +245,7 @@ def test_a_pair_where_no_larva_matches_warns(tmp_path, data, capsys):
             assert len(r["targets"]) >= 2 and not any(t["fire"] for t in r["targets"])
 
 
-def test_one_pair_whose_names_hold_glob_characters(tmp_path, data):
+def test_one_pair_whose_names_hold_glob_characters(tmp_path, data, capsys):
     """Two files are one pair, whatever their names: "left[1].png" is not a pattern here."""
     _, dirs = data
     d = dirs[0]
@@ -256,6 +256,10 @@ def test_one_pair_whose_names_hold_glob_characters(tmp_path, data):
                "--calib", str(d / "calib.json"), "--out", str(out)])
     assert rc == 0 and out.is_file()
     assert json.loads(out.read_text())["format"] == "pestloc.result/1"
+    capsys.readouterr()                          # a mistyped right image: said so, in one line
+    assert main(["locate", str(tmp_path / "left[1].png"), str(tmp_path / "right[2].png"),
+                 "--calib", str(d / "calib.json"), "--out", str(tmp_path / "r2.json")]) == 2
+    _one_line_error(capsys, "no right images found", "right[2].png")
 
 
 def test_usage_error_is_not_a_traceback(capsys):

@@ -189,9 +189,8 @@ def locate(
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                                    centroid_search, continuation_check, nir_acceptance, edge_refiner,
                                    max_body_length_mm, max_narrow_section, size_from=first)
-    # two files are one pair, even if their names hold glob characters ("left[1].png")
-    many = not (lp.is_file() and rp.is_file()) and (any(c in left + right for c in "*?[") or lp.is_dir()
-                                                    or rp.is_dir())
+    # a file is one image, even if its name holds glob characters ("left[1].png")
+    many = any((any(c in spec for c in "*?[") and not p.is_file()) or p.is_dir() for spec, p in ((left, lp), (right, rp)))
     if workers is not None or not many:
         set_workers(locator, workers or 1)
     if csv_out is not None and csv_out.is_dir():
@@ -214,8 +213,10 @@ def locate(
                    f"{result['timings_ms']['total']:.1f} ms -> {out}", err=True)
         return
     lefts, rights = io.list_images(left), io.list_images(right)
-    if not lefts:
-        raise InputError(f"no left images found for {left!r}")
+    for side, spec, found in (("left", left, lefts), ("right", right, rights)):
+        if not found:
+            raise InputError(f"no {side} images found for {spec!r} (no such file or folder, and no file matches it "
+                             "as a pattern)")
     if len(lefts) != len(rights):
         raise InputError(f"{len(lefts)} left images but {len(rights)} right images")
     if out.exists() and not out.is_dir():
