@@ -82,7 +82,7 @@ def test_batch_keeps_going_past_a_bad_pair(tmp_path, data, capsys):
 @pytest.mark.parametrize("case", ["missing", "sizes", "calib_size", "bad_calib", "depth", "segmenter", "extr",
                                   "length", "nan_calib", "inf_depth", "nan_extr", "rough_extr", "out_is_dir",
                                   "csv_is_dir", "hsv_on_grey", "workers_env", "z_tolerance", "near_depth", "frac_size", "k_row",
-                                  "side_list", "inf_T"])
+                                  "side_list", "inf_T", "rms_text"])
 def test_bad_input_one_line(tmp_path, data, capsys, monkeypatch, case):
     _, dirs = data
     d = dirs[0]
@@ -123,13 +123,15 @@ def test_bad_input_one_line(tmp_path, data, capsys, monkeypatch, case):
         needles = ("finite",)
     elif case == "near_depth":                   # disparities far wider than the image: accepted before
         extra, needles = ["--depth-range-mm", "1", "2"], ("disparities",)
-    elif case in ("frac_size", "k_row", "side_list"):   # accepted (or a cryptic message) before
+    elif case in ("frac_size", "k_row", "side_list", "rms_text"):   # accepted (or a cryptic message) before
         c = json.loads(calib.read_text())
         if case == "frac_size":
             c["image_size"], needles = [c["image_size"][0] + 0.7, c["image_size"][1]], ("whole pixels",)
         elif case == "k_row":
             c["left"]["K"][2] = [0.1, 0, 5]
             needles = ("camera matrix",)
+        elif case == "rms_text":
+            c["rms_px"], needles = "abc", ("rms_px",)
         else:
             c["left"], needles = [1, 2], ("'left' must be an object",)
         calib = tmp_path / "c.json"

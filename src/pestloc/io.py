@@ -57,6 +57,9 @@ def calibration_from_dict(d: dict[str, Any], *, source: str = "calibration") -> 
         for side in ("left", "right"):
             if not isinstance(d[side], dict):
                 raise CalibrationError(f"{source}: {side!r} must be an object with K and dist")
+        rms = d.get("rms_px")
+        if rms is not None and (isinstance(rms, bool) or not isinstance(rms, (int, float)) or not np.isfinite(rms)):
+            raise CalibrationError(f"{source}: rms_px must be a number or null, got {rms!r}")
         return StereoCalibration(
             image_size_wh=tuple(int(v) for v in size),
             left=Camera(np.array(d["left"]["K"], float), np.array(d["left"]["dist"], float)),
