@@ -13,8 +13,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .errors import CalibrationError, InputError
-from .types import Camera, StereoCalibration
+from .errors import CalibrationError, InputError, NoImageSizeError
+from .types import Camera, StereoCalibration, rigid_transform_problem
 
 CALIB_FORMAT = "pestloc.stereo-calibration/1"
 
@@ -132,7 +132,7 @@ def _read_opencv_calibration(path: Path, extrinsics: Path | None,
     if size is None and image_size is not None:
         size = tuple(int(v) for v in image_size)
     if size is None:
-        raise CalibrationError(f"{path}: OpenCV calibration has no image_size; pestloc needs it "
+        raise NoImageSizeError(f"{path}: OpenCV calibration has no image_size; pestloc needs it "
                                "(add `image_size: [W, H]`, or give the images it is for)")
     try:
         return StereoCalibration(size, Camera(nodes["M1"], nodes["D1"].ravel()),
@@ -257,13 +257,9 @@ def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
         M = np.array(d["robot_from_camera"], dtype=float)
     except (KeyError, TypeError, ValueError):
         raise InputError(f"{path}: needs robot_from_camera as a 4x4 list") from None
-    if M.shape != (4, 4) or not np.isfinite(M).all():
-        raise InputError(f"{path}: robot_from_camera must be a 4x4 transform of finite numbers")
-    if not np.allclose(M[3], [0, 0, 0, 1]) or \
-            not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(M[:3, :3]) <= 0:
-        off = float(np.abs(M[:3, :3] @ M[:3, :3].T - np.eye(3)).max())
-        raise InputError(f"{path}: robot_from_camera must be a 4x4 rigid transform (bottom row 0 0 0 1, a "
-                         f"rotation with R R^T = I to 1e-6: off by {off:.1e}; write it with more digits)")
+    problem = rigid_transform_problem(M)
+    if problem:
+        raise InputError(f"{path}: robot_from_camera {problem}")
     return M
 
 

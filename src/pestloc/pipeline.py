@@ -45,7 +45,7 @@ from .segmentation.base import ScaleHint
 from .strike import (StrikeConfig, end_cut_spans, end_width_ratios, midpoint_along, narrow_section_widths,
                      strike_point)
 from .triangulation import project_points, triangulate
-from .types import Instance
+from .types import Instance, rigid_transform_problem
 
 log = logging.getLogger(__name__)
 
@@ -223,11 +223,10 @@ class Locator:
         self.disparity_range_px = rig.disparity_range_px(config.depth_range_mm)
         self.workspace_mm = config.workspace_mm or self._default_workspace()
         if robot_from_camera is not None:
-            M = np.asarray(robot_from_camera, float)
-            if M.shape != (4, 4) or not np.isfinite(M).all() or not np.allclose(M[3], [0, 0, 0, 1]) or \
-                    not np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(M[:3, :3]) <= 0:
-                raise ValueError("`robot_from_camera` must be a 4x4 rigid transform")
-            robot_from_camera = M
+            problem = rigid_transform_problem(robot_from_camera)
+            if problem:
+                raise ValueError(f"`robot_from_camera` {problem}")
+            robot_from_camera = np.asarray(robot_from_camera, float)
         self.robot_from_camera = robot_from_camera
         self.matcher = RoiMatcher(rig, self.disparity_range_px, match_config=config.match,
                                   mask_margin_px=config.mask_margin_px)
@@ -614,7 +613,7 @@ class Locator:
         Xr = X @ rig.R1.T
         tgt.disparity_px = float(rig.f_rect * rig.baseline_mm / Xr[2])
         tgt.sigma_mm = self._sigma(X, sig_d, tgt.body_width_px,
-                                   getattr(sp, "along_sigma_px", 0.0) if self.hold_guessed_rings else 0.0)
+                                   sp.along_sigma_px if self.hold_guessed_rings else 0.0)
         if self.robot_from_camera is not None:
             tgt.xyz_robot_mm = self.robot_from_camera[:3, :3] @ X + self.robot_from_camera[:3, 3]
         if cfg.hole_check:

@@ -210,3 +210,17 @@ class Instance:
         x0 = max(int(cols[0]) - pad_px, 0)
         x1 = min(int(cols[-1]) + pad_px + 1, mask.shape[1])
         return Instance(mask[y0:y1, x0:x1].copy(), (x0, y0), float(score), label)
+
+
+def rigid_transform_problem(M) -> str | None:
+    """What keeps `M` from being a 4x4 rigid transform (finite, bottom row 0 0 0 1, a proper rotation to
+    1e-6), or None."""
+    M = np.asarray(M, dtype=float)
+    if M.shape != (4, 4) or not np.isfinite(M).all():
+        return "must be a 4x4 transform of finite numbers"
+    R = M[:3, :3]
+    if not np.allclose(M[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) <= 0:
+        off = float(np.abs(R @ R.T - np.eye(3)).max())
+        return (f"must be a 4x4 rigid transform (bottom row 0 0 0 1, a rotation with R R^T = I to 1e-6: off by "
+                f"{off:.1e}; write it with more digits)")
+    return None

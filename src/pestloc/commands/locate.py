@@ -12,7 +12,7 @@ from pathlib import Path
 import typer
 
 from .. import io
-from ..errors import CalibrationError, InputError, PestLocError
+from ..errors import InputError, NoImageSizeError, PestLocError
 from ..progress import progress_bar
 
 log = logging.getLogger(__name__)
@@ -47,8 +47,8 @@ def build_locator(calib: Path, segmenter: str, depth_range_mm, workspace_mm, z_t
     try:
         cal = io.read_calibration(calib)
         size = None
-    except CalibrationError as e:         # an OpenCV file without a size (stereo_calib's): the images'
-        size = _opencv_size(calib, size_from) if "no image_size" in str(e) else None
+    except NoImageSizeError:             # an OpenCV file without a size (stereo_calib's): the images'
+        size = _opencv_size(calib, size_from)
         if size is None:
             raise
         cal = io.read_calibration(calib, image_size=size)
@@ -184,13 +184,14 @@ def locate(
 ) -> None:
     """Locate every larva of a stereo pair and write RESULT.json (INTERFACES.md schema)."""
     lp, rp = Path(left), Path(right)
-    pattern = any(c in left for c in "*?[") or lp.is_dir()
-    first = lp if lp.is_file() or not pattern else next(iter(io.list_images(left)), None)
+    # a file is one image, even if its name holds glob characters ("left[1].png")
+    is_batch = [(any(c in spec for c in "*?[") and not p.is_file()) or p.is_dir()
+                for spec, p in ((left, lp), (right, rp))]
+    many = any(is_batch)
+    first = next(iter(io.list_images(left)), None) if is_batch[0] else lp
     locator, truth = build_locator(calib, segmenter, depth_range_mm, workspace_mm, z_tolerance_mm, extrinsics,
                                    centroid_search, continuation_check, nir_acceptance, edge_refiner,
                                    max_body_length_mm, max_narrow_section, size_from=first)
-    # a file is one image, even if its name holds glob characters ("left[1].png")
-    many = any((any(c in spec for c in "*?[") and not p.is_file()) or p.is_dir() for spec, p in ((left, lp), (right, rp)))
     if workers is not None or not many:
         set_workers(locator, workers or 1)
     if csv_out is not None and csv_out.is_dir():
